@@ -1,0 +1,308 @@
+"""The one config schema of the project (ml_collections), shared by every `configs/*.py` file.
+
+A config file calls `make_config(arg, **pruning)` and returns it, e.g. `configs/student_h.py`:
+
+    def get_config(arg=None):
+      return make_config(arg, name="student_h", width_3db=0.75, width_bb=0.5, width_dh=0.5, depth_3db=0.25)
+
+`arg` picks the scale: "demo" (default: the embedded synthetic dataset, tiny widths, runs on a laptop
+CPU), "nuscenes" (the paper's nuScenes geometry and widths), "livox" (the custom/Livox format with
+the paper's 3 classes), "tiny" (unit tests). Pruning multipliers follow the paper's Table
+("Model Compression Results"): width = channels of 3DB / BB / DH, depth = number of Mamba layers
+of the 3DB; the BEV backbone depth is fixed. How each multiplier maps to concrete layer counts is
+decided in `apply_pruning` and documented there.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import ml_collections
+
+NUSCENES_CLASSES = (
+    "car", "truck", "construction_vehicle", "bus", "trailer",
+    "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
+)
+LIVOX_CLASSES = ("Pedestrian", "Car", "Motorcyclist")
+SCALES = ("demo", "nuscenes", "livox", "tiny")
+
+
+def _data_config(scale: str) -> ml_collections.ConfigDict:
+  d = ml_collections.ConfigDict()
+  d.name = "synthetic"            # synthetic | nuscenes | custom
+  d.root = ""                     # dataroot; "" = <workdir>/data for the synthetic set
+  d.version = "v1.0-trainval"
+  d.train_split = "train"
+  d.val_split = "val"
+  d.subset = 1.0                  # fraction of the training samples (the paper's 20% runs: 0.2)
+  d.class_names = list(NUSCENES_CLASSES)
+  d.num_point_features = 5        # x, y, z, intensity, time lag
+  d.max_sweeps = 10
+  d.point_cloud_range = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
+  d.voxel_size = [0.3, 0.3, 0.25]
+  d.max_points = 300_000          # P: points per sample after padding
+  d.max_voxels = 60_000           # V: voxels per sample after padding
+  d.max_boxes = 128               # M: GT boxes per sample after padding
+  d.num_workers = 2
+  d.seed = 0
+  # Synthetic world (used when name == "synthetic").
+  d.synthetic = ml_collections.ConfigDict()
+  d.synthetic.scenes = 12
+  d.synthetic.samples_per_scene = 10
+  d.synthetic.val_scenes = 3
+  d.synthetic.sweeps = 3
+  d.synthetic.seed = 0
+  d.synthetic.range_m = 50.0
+  d.synthetic.beams = 32
+  d.synthetic.azimuth_steps = 1024
+  # Augmentation (OpenPCDet / LION nuScenes recipe).
+  a = ml_collections.ConfigDict()
+  a.enabled = True
+  a.gt_sampling = True
+  a.sample_groups = {"car": 2, "truck": 3, "construction_vehicle": 7, "bus": 4, "trailer": 6,
+                     "barrier": 2, "motorcycle": 6, "bicycle": 6, "pedestrian": 2,
+                     "traffic_cone": 2}
+  a.min_points_in_gt = 5
+  a.flip = ("x", "y")
+  a.rotation = [-0.78539816, 0.78539816]
+  a.scaling = [0.9, 1.1]
+  a.translate_std = [0.5, 0.5, 0.5]
+  a.fade_epochs = 4               # GT sampling switched off for the last N epochs
+  d.augment = a
+
+  if scale in ("demo", "tiny"):
+    d.point_cloud_range = [-25.6, -25.6, -3.0, 25.6, 25.6, 1.0]
+    d.voxel_size = [0.4, 0.4, 0.25]       # grid 128 x 128 x 16
+    d.max_sweeps = 3
+    d.max_points = 40_000
+    d.max_voxels = 12_000
+    d.max_boxes = 48
+    d.augment.fade_epochs = 1
+    d.augment.sample_groups = {k: 1 for k in d.augment.sample_groups}
+  if scale == "tiny":
+    d.point_cloud_range = [-12.8, -12.8, -3.0, 12.8, 12.8, 1.0]
+    d.voxel_size = [0.4, 0.4, 0.5]        # grid 64 x 64 x 8
+    d.max_points = 8_000
+    d.max_voxels = 2_048
+    d.max_boxes = 16
+    d.synthetic.scenes = 2
+    d.synthetic.samples_per_scene = 3
+    d.synthetic.val_scenes = 1
+    d.synthetic.sweeps = 2
+    d.synthetic.range_m = 14.0
+    d.synthetic.beams = 16
+    d.synthetic.azimuth_steps = 512
+  if scale == "livox":
+    d.name = "custom"
+    d.class_names = list(LIVOX_CLASSES)
+    d.max_sweeps = 1
+    d.augment.gt_sampling = True
+    d.augment.sample_groups = {"Pedestrian": 2, "Car": 2, "Motorcyclist": 4}
+  return d
+
+
+def _model_config(scale: str) -> ml_collections.ConfigDict:
+  m = ml_collections.ConfigDict()
+  m.vfe = ml_collections.ConfigDict()
+  m.vfe.num_filters = [128, 128]
+
+  b = ml_collections.ConfigDict()
+  b.type = "multi_branch"           # multi_branch | lion | sparse_conv
+  b.branches = ("shallow", "deep")  # ablation: ("shallow",) or ("deep",)
+  b.fusion = "sum"                  # "sum" (paper Fig. 2: x + shallow + deep) | "concat" (text: concat + fuse)
+  b.feature_dim = 128
+  b.num_blocks = 4
+  b.depths = [2, 2, 2, 2]           # LION block depth of each deep branch
+  b.shallow_layers = [1, 1, 1, 1]   # Mamba layers of each shallow branch
+  b.window_shapes = [[13, 13, 32], [13, 13, 16], [13, 13, 8], [13, 13, 4]]   # (x, y, z)
+  b.group_sizes = [4096, 2048, 1024, 512]
+  b.block_down_scales = [2, 2, 2]   # LION-block internal merge stride (x, y, z)
+  b.stage_down_z = 2                # merge along z between blocks (LION `dow`)
+  b.out_window = [13, 13, 2]
+  b.out_group_size = 256
+  b.diffusion = True
+  b.diff_scale = 0.2
+  b.shift = True
+  b.d_state = 16
+  b.d_conv = 4
+  b.expand = 2
+  b.drop_path = 0.2
+  b.scan_method = "auto"
+  m.backbone3d = b
+
+  bev = ml_collections.ConfigDict()
+  bev.layer_nums = [1, 2, 2]
+  bev.layer_strides = [1, 2, 2]
+  bev.num_filters = [128, 128, 256]
+  bev.upsample_strides = [0.5, 1, 2]
+  bev.num_upsample_filters = [128, 128, 128]
+  m.bev = bev
+
+  h = ml_collections.ConfigDict()
+  h.type = "transfusion"            # transfusion | center
+  h.num_proposals = 200
+  h.hidden_channel = 128
+  h.num_heads = 8
+  h.ffn_channel = 256
+  h.feature_map_stride = 2
+  h.query_radius = 20
+  h.gaussian_overlap = 0.1
+  h.min_radius = 2
+  h.nms_kernel_size = 3
+  h.shared_conv_channel = 64        # CenterHead
+  h.code_weights = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]
+  h.loss_weights = {"cls": 1.0, "bbox": 0.25, "hm": 1.0, "iou": 0.5}
+  h.score_thresh = 0.0
+  h.post_center_range = [-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]
+  h.max_detections = 200
+  h.nms_thresh = 0.2
+  m.head = h
+
+  m.pruning = ml_collections.ConfigDict(
+      {"width_3db": 1.0, "width_bb": 1.0, "width_dh": 1.0, "depth_3db": 1.0})
+
+  if scale in ("demo", "tiny"):
+    # Demo scale: the paper's architecture with every channel count divided by 4 (tiny: by 8),
+    # windows / groups fitted to the 128 x 128 x 16 synthetic grid.
+    div = 4 if scale == "demo" else 8
+    m.vfe.num_filters = [128 // div, 128 // div]
+    b.feature_dim = 128 // div
+    b.window_shapes = [[8, 8, 16], [8, 8, 8], [8, 8, 4], [8, 8, 2]]
+    b.group_sizes = [512, 256, 128, 64]
+    b.out_window = [8, 8, 1]
+    b.out_group_size = 64
+    bev.num_filters = [128 // div, 128 // div, 256 // div]
+    bev.num_upsample_filters = [128 // div] * 3
+    h.hidden_channel = 128 // div
+    h.ffn_channel = 256 // div
+    h.num_heads = 2
+    h.num_proposals = 64
+    h.query_radius = 6
+    h.shared_conv_channel = 64 // div
+    h.post_center_range = [-30.0, -30.0, -10.0, 30.0, 30.0, 10.0]
+    h.max_detections = 64
+  if scale == "tiny":
+    b.num_blocks = 2
+    b.depths = [1, 1]
+    b.shallow_layers = [1, 1]
+    b.window_shapes = [[8, 8, 8], [8, 8, 4]]
+    b.group_sizes = [64, 32]
+    b.out_window = [8, 8, 2]
+    b.out_group_size = 32
+    b.drop_path = 0.0
+    h.num_proposals = 16
+    h.max_detections = 16
+    h.query_radius = 3
+  return m
+
+
+def _train_config(scale: str) -> ml_collections.ConfigDict:
+  t = ml_collections.ConfigDict()
+  t.seed = 0
+  t.batch_size = 16                 # global batch (split over devices)
+  t.epochs = 36
+  t.steps = -1                      # -1: derive from epochs and dataset size
+  t.lr = 0.003
+  t.weight_decay = 0.05
+  t.betas = [0.9, 0.99]
+  t.moms = [0.95, 0.85]
+  t.pct_start = 0.4
+  t.div_factor = 10.0
+  t.grad_clip = 35.0
+  t.ckpt_every_steps = 500
+  t.keep_checkpoints = 3
+  t.log_every_steps = 50
+  t.eval_every_epochs = 4
+  t.max_nonfinite_in_row = 5
+  t.mesh_axes = ("data",)
+  if scale in ("demo", "tiny"):
+    t.batch_size = 2
+    t.epochs = 6
+    t.lr = 0.003
+    t.ckpt_every_steps = 25
+    t.log_every_steps = 5
+    t.eval_every_epochs = 2
+  if scale == "tiny":
+    t.batch_size = 2
+    t.epochs = 1
+    t.steps = 4
+    t.ckpt_every_steps = 2
+    t.log_every_steps = 1
+    t.eval_every_epochs = 1
+  return t
+
+
+def _distill_config() -> ml_collections.ConfigDict:
+  k = ml_collections.ConfigDict()
+  k.method = "ours"                 # ours | none | fitnet | mimic | fg | sparsekd | pointdistiller | itkd
+  k.alpha = 1.0                     # weight of the box-aware Mamba feature KD
+  k.beta = 0.5                      # weight of the head KD
+  k.box_aware = True                # False: the "naive" all-voxel variant
+  k.projector = "mamba"             # mamba | mlp | transformer | conv1x1
+  k.feature_source = "final"        # "final" or "block<i>" (output of backbone block i)
+  k.head_weights = {"cls": 1.0, "reg": 1.0, "hm": 1.0}
+  k.baseline = ml_collections.ConfigDict()   # method-specific knobs (see distill/baselines.py)
+  return k
+
+
+def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: float = 1.0,
+                width_bb: float = 1.0, width_dh: float = 1.0,
+                depth_3db: float = 1.0) -> ml_collections.ConfigDict:
+  """Builds a complete config. `arg` is the scale (see module docstring); default "demo"."""
+  scale = (arg or "demo").strip()
+  if scale not in SCALES:
+    raise ValueError(f"unknown config scale {scale!r}; choose one of {SCALES}")
+  c = ml_collections.ConfigDict()
+  c.name = name
+  c.scale = scale
+  c.data = _data_config(scale)
+  c.model = _model_config(scale)
+  c.train = _train_config(scale)
+  c.distill = _distill_config()
+  c.teacher = ml_collections.ConfigDict()
+  c.teacher.config = "teacher"      # name of a configs/<name>.py
+  c.teacher.ckpt = ""               # a checkpoint dir; "" = train the teacher in <workdir>/teacher
+  c.eval = ml_collections.ConfigDict()
+  c.eval.num_bev_pictures = 4
+  c.eval.livox_distance = 2.0
+  c.eval.latency_runs = 20
+  c.eval.latency_warmup = 3
+  c.run = ml_collections.ConfigDict()
+  c.run.student_without_kd = True   # also train the student alone for the comparison table
+  c.model.pruning.width_3db = width_3db
+  c.model.pruning.width_bb = width_bb
+  c.model.pruning.width_dh = width_dh
+  c.model.pruning.depth_3db = depth_3db
+  apply_pruning(c.model)
+  return c
+
+
+def _scale_ch(c: int, w: float, multiple: int = 8) -> int:
+  return max(multiple, int(round(c * w / multiple)) * multiple) if c >= multiple else max(1, int(round(c * w)))
+
+
+def apply_pruning(m: ml_collections.ConfigDict) -> None:
+  """Applies `m.pruning` to the concrete widths/depths in place.
+
+  width_3db scales the VFE filters and the 3D backbone feature dim; width_bb scales every BEV
+  backbone filter count; width_dh scales the head's hidden/ffn/shared channels. depth_3db scales the
+  number of Mamba layers of the 3D backbone: each deep branch's LION depth and each shallow
+  branch's layer count become round(depth * d) with a floor of 1 (see README, "Pruning").
+  """
+  p = m.pruning
+  for k in ("width_3db", "width_bb", "width_dh", "depth_3db"):
+    v = float(p[k])
+    if not (0.0 < v <= 1.0) or math.isnan(v):
+      raise ValueError(f"config.model.pruning.{k}={v} must be in (0, 1]")
+  b = m.backbone3d
+  m.vfe.num_filters = [_scale_ch(f, p.width_3db) for f in m.vfe.num_filters]
+  b.feature_dim = _scale_ch(b.feature_dim, p.width_3db)
+  b.depths = [max(1, int(round(d * p.depth_3db))) for d in b.depths]
+  b.shallow_layers = [max(1, int(round(d * p.depth_3db))) for d in b.shallow_layers]
+  m.bev.num_filters = [_scale_ch(f, p.width_bb) for f in m.bev.num_filters]
+  m.bev.num_upsample_filters = [_scale_ch(f, p.width_bb) for f in m.bev.num_upsample_filters]
+  m.head.hidden_channel = _scale_ch(m.head.hidden_channel, p.width_dh)
+  m.head.ffn_channel = _scale_ch(m.head.ffn_channel, p.width_dh)
+  m.head.shared_conv_channel = _scale_ch(m.head.shared_conv_channel, p.width_dh)
+  m.head.num_heads = max(1, min(m.head.num_heads, m.head.hidden_channel // 8))
