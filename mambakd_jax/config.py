@@ -56,6 +56,8 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
   d.synthetic.range_m = 50.0
   d.synthetic.beams = 32
   d.synthetic.azimuth_steps = 1024
+  d.synthetic.objects_per_scene = 24  # annotated objects per scene (at least one of every class)
+  d.synthetic.workers = 2             # processes used to simulate scenes
   # Augmentation (OpenPCDet / LION nuScenes recipe).
   a = ml_collections.ConfigDict()
   a.enabled = True
@@ -93,6 +95,8 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.synthetic.range_m = 14.0
     d.synthetic.beams = 16
     d.synthetic.azimuth_steps = 512
+    d.synthetic.objects_per_scene = 12
+    d.synthetic.workers = 1
   if scale == "livox":
     d.name = "custom"
     d.class_names = list(LIVOX_CLASSES)
@@ -129,6 +133,17 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
   b.expand = 2
   b.drop_path = 0.2
   b.scan_method = "auto"
+  # Static capacities: LION-block level l (after l internal merges) holds ceil(N * coarse_capacity**l)
+  # voxels; backbone stages keep N. Real voxels that lose their slot are counted ("dropped_voxels").
+  b.coarse_capacity = 0.5
+  b.dow_strides_z = [2, 2, 2, 2]    # z stride of the dow after each block (set by apply_pruning)
+  # Sparse-conv encoder (type "sparse_conv", the CenterPoint baseline): per level a strided
+  # sparse conv (kernel = stride, zyx; none at [1,1,1]) then `conv_blocks` submanifold res blocks.
+  b.conv_channels = [16, 32, 64, 128]
+  b.conv_blocks = [1, 2, 3, 3]
+  b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [2, 1, 1]]
+  b.conv_out_channels = 128
+  b.conv_out_stride = [2, 1, 1]
   m.backbone3d = b
 
   bev = ml_collections.ConfigDict()
@@ -150,13 +165,26 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
   h.gaussian_overlap = 0.1
   h.min_radius = 2
   h.nms_kernel_size = 3
-  h.shared_conv_channel = 64        # CenterHead
+  h.shared_conv_channel = 64        # CenterHead shared conv; also TransFusion SeparateHead hidden width
   h.code_weights = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2]
   h.loss_weights = {"cls": 1.0, "bbox": 0.25, "hm": 1.0, "iou": 0.5}
   h.score_thresh = 0.0
   h.post_center_range = [-61.2, -61.2, -10.0, 61.2, 61.2, 10.0]
   h.max_detections = 200
-  h.nms_thresh = 0.2
+  h.nms_thresh = 0.2                # CenterHead rotated-NMS IoU threshold
+  # TransFusion details (OpenPCDet / DSVT nuScenes): Hungarian cost weights, IoU score
+  # rectification, classes without local-max suppression at query init, and the classes that get
+  # their own rotated NMS at decode time (all other classes: no NMS).
+  h.hungarian_costs = {"cls": 0.15, "reg": 0.25, "iou": 0.25}
+  h.iou_rectifier = 0.5
+  h.no_suppress_class_names = ["pedestrian", "traffic_cone"]
+  h.nms_class_names = ["pedestrian", "traffic_cone"]
+  h.class_nms_thresh = 0.175
+  # CenterHead (single task over all classes): code order (dx_off, dy_off, z, log dx, log dy,
+  # log dz, cos, sin, vx, vy) with OpenPCDet's nuScenes code weights; losses hm + 0.25 * L1.
+  h.center_code_weights = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, 1.0, 1.0]
+  h.center_loss_weights = {"cls": 1.0, "loc": 0.25}
+  h.center_score_thresh = 0.1
   m.head = h
 
   m.pruning = ml_collections.ConfigDict(
@@ -172,6 +200,9 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
     b.group_sizes = [512, 256, 128, 64]
     b.out_window = [8, 8, 1]
     b.out_group_size = 64
+    b.conv_channels = [16 // (div // 2), 32 // (div // 2), 64 // div, 128 // div]
+    b.conv_blocks = [1, 1, 2, 2]
+    b.conv_out_channels = 128 // div
     bev.num_filters = [128 // div, 128 // div, 256 // div]
     bev.num_upsample_filters = [128 // div] * 3
     h.hidden_channel = 128 // div
@@ -191,6 +222,10 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
     b.out_window = [8, 8, 2]
     b.out_group_size = 32
     b.drop_path = 0.0
+    b.dow_strides_z = [2, 2]
+    b.conv_blocks = [1, 1, 1, 1]
+    b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [1, 1, 1]]
+    b.conv_out_stride = [1, 1, 1]
     h.num_proposals = 16
     h.max_detections = 16
     h.query_radius = 3
@@ -243,6 +278,26 @@ def _distill_config() -> ml_collections.ConfigDict:
   k.feature_source = "final"        # "final" or "block<i>" (output of backbone block i)
   k.head_weights = {"cls": 1.0, "reg": 1.0, "hm": 1.0}
   k.baseline = ml_collections.ConfigDict()   # method-specific knobs (see distill/baselines.py)
+  kb = k.baseline
+  kb.bev_feature = "bev"            # BEV map distilled by fitnet/mimic/fg/itkd: "bev" | "bev_in"
+  kb.voxel_feature = "final"        # voxels distilled by pointdistiller: "final" | "block<i>"
+  kb.fitnet_weight = 1.0
+  kb.mimic_weight = 0.1             # SparseKD `mode: rois` weight
+  kb.mimic_grid = 7
+  kb.fg_weight = 0.01               # FG's --ilw
+  kb.fg_soft = False
+  kb.sparsekd_hm_weight = 15.0      # cp-voxel-xs_sparsekd.yaml
+  kb.sparsekd_reg_weight = 0.2
+  kb.sparsekd_tgi = True            # teacher-guided init (first-N narrowing) of the student
+  kb.sparsekd_label_kd = True       # teacher boxes above score_thresh join the student targets
+  kb.sparsekd_score_thresh = 0.6
+  kb.match_radius = 2.0             # heatmap cells: GT centre -> nearest query (reg / head KD)
+  kb.pd_weight = 1.0
+  kb.pd_num_voxels = 256            # PointDistiller: important voxels (paper PP: 6000)
+  kb.pd_k = 16                      # neighbours (paper: 128)
+  kb.pd_temperature = 0.01
+  kb.pd_dim = 32
+  kb.itkd_lambda = 0.5              # L = lambda KD + (1 - lambda) det
   return k
 
 
@@ -266,6 +321,8 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.eval = ml_collections.ConfigDict()
   c.eval.num_bev_pictures = 4
   c.eval.livox_distance = 2.0
+  c.eval.livox_min_recall = 0.1       # nuScenes-style AP clipping for the Livox AP (0 = plain AP)
+  c.eval.livox_min_precision = 0.1
   c.eval.latency_runs = 20
   c.eval.latency_warmup = 3
   c.run = ml_collections.ConfigDict()
@@ -286,9 +343,21 @@ def apply_pruning(m: ml_collections.ConfigDict) -> None:
   """Applies `m.pruning` to the concrete widths/depths in place.
 
   width_3db scales the VFE filters and the 3D backbone feature dim; width_bb scales every BEV
-  backbone filter count; width_dh scales the head's hidden/ffn/shared channels. depth_3db scales the
-  number of Mamba layers of the 3D backbone: each deep branch's LION depth and each shallow
-  branch's layer count become round(depth * d) with a floor of 1 (see README, "Pruning").
+  backbone filter count; width_dh scales the head's hidden/ffn/shared channels (multiples of 8).
+
+  depth_3db (delta) scales the number of Mamba layers of the 3D backbone (the BEV backbone depth
+  is fixed). The paper does not say how; our mapping, for a teacher with n blocks:
+    * blocks kept: n' = max(min(2, n), round(n * delta)); block j' of the student takes the
+      window shape / group size of teacher block floor(j' * n / n'), and its dow z-stride is the
+      product of the teacher strides it replaces, so the final grid (and the BEV input) is the
+      teacher's;
+    * deep branch LION depth: max(1, round(d * delta));
+    * shallow branch Mamba layers: min(s, floor(2 * s * delta)) (its Conv3D + LayerNorm stay).
+  At nuScenes scale (n = 4, d = 2, s = 1) this gives, in Mamba layers (x + y passes) incl. the
+  final linear_out: delta 1 -> 4 MBBs x (4 deep + 1 shallow) + 1 = 21; delta 0.5 -> 2 MBBs x
+  (2 + 1) + 1 = 7; delta 0.25 -> 2 MBBs x (2 + 0) + 1 = 5. Parameter counts against the paper's
+  Table are in the README ("Pruning"); keeping all 4 blocks and only thinning them cannot reach
+  the paper's 11.04 M for student-d (it stays >= 14.9 M), which is why whole blocks go.
   """
   p = m.pruning
   for k in ("width_3db", "width_bb", "width_dh", "depth_3db"):
@@ -298,8 +367,24 @@ def apply_pruning(m: ml_collections.ConfigDict) -> None:
   b = m.backbone3d
   m.vfe.num_filters = [_scale_ch(f, p.width_3db) for f in m.vfe.num_filters]
   b.feature_dim = _scale_ch(b.feature_dim, p.width_3db)
-  b.depths = [max(1, int(round(d * p.depth_3db))) for d in b.depths]
-  b.shallow_layers = [max(1, int(round(d * p.depth_3db))) for d in b.shallow_layers]
+  b.conv_channels = [_scale_ch(f, p.width_3db) for f in b.conv_channels]
+  b.conv_out_channels = _scale_ch(b.conv_out_channels, p.width_3db)
+  delta = float(p.depth_3db)
+  if delta < 1.0:
+    n = int(b.num_blocks)
+    for key in ("depths", "shallow_layers", "window_shapes", "group_sizes", "dow_strides_z"):
+      if len(b[key]) != n:
+        raise ValueError(f"config.model.backbone3d.{key} has {len(b[key])} entries, expected {n}")
+    n2 = max(min(2, n), int(round(n * delta)))
+    idx = [(j * n) // n2 for j in range(n2)]
+    ends = idx[1:] + [n]
+    b.dow_strides_z = [int(math.prod(b.dow_strides_z[i:e])) for i, e in zip(idx, ends)]
+    b.depths = [max(1, int(round(b.depths[i] * delta))) for i in idx]
+    b.shallow_layers = [min(int(b.shallow_layers[i]), int(math.floor(2 * b.shallow_layers[i] * delta)))
+                        for i in idx]
+    b.window_shapes = [list(b.window_shapes[i]) for i in idx]
+    b.group_sizes = [int(b.group_sizes[i]) for i in idx]
+    b.num_blocks = n2
   m.bev.num_filters = [_scale_ch(f, p.width_bb) for f in m.bev.num_filters]
   m.bev.num_upsample_filters = [_scale_ch(f, p.width_bb) for f in m.bev.num_upsample_filters]
   m.head.hidden_channel = _scale_ch(m.head.hidden_channel, p.width_dh)

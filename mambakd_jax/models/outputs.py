@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import jax
 from flax import struct
@@ -23,6 +23,8 @@ class HeadOutput:
   query_index: (B, Q) int32 flat BEV cell index y * W + x of each proposal.
   query_label: (B, Q) int32 class of the proposal's heatmap peak.
   query_score: (B, Q) heatmap score of each proposal's peak.
+  dense_boxes: optional (B, H, W, 10) dense per-cell regression maps (CenterHead: its raw code
+    (x offset, y offset, z, log dx, log dy, log dz, cos, sin, vx, vy)); None for TransFusion.
   """
 
   heatmap: jax.Array
@@ -32,6 +34,7 @@ class HeadOutput:
   query_index: jax.Array
   query_label: jax.Array
   query_score: jax.Array
+  dense_boxes: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -50,3 +53,4 @@ class DetectorOutput:
   block_voxels: Tuple[SparseVoxels, ...]
   bev: jax.Array
   bev_in: Optional[jax.Array] = None
+  stats: Optional[Dict[str, jax.Array]] = None  # diagnostics, e.g. "dropped_voxels" () int32

@@ -1,0 +1,176 @@
+"""Host-side (numpy) dynamic voxelization of one point cloud into fixed-size padded arrays.
+
+Conventions (spconv `PointToVoxel`, OpenPCDet):
+  * the grid size per axis is `round((max - min) / voxel)`; a point belongs to voxel
+    `floor((p - min) / voxel)` computed in float32, and is kept only when that index is in
+    `[0, grid)` on every axis, i.e. the range is half-open `[min, max)`;
+  * coordinates are returned as (z, y, x) int32;
+  * capacity policy: voxels are numbered in the order of their first point (the order in which
+    spconv allocates them). When there are more than `max_voxels` distinct voxels, the first
+    `max_voxels` in that order are kept and the points of every later voxel are dropped
+    (`point_voxel = -1`), with a `warnings.warn` and `num_dropped_capacity` counting the
+    dropped points. This is spconv's policy too, so the kept voxel set is the same.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple, Sequence, Tuple
+
+import numpy as np
+
+
+class VoxelizationResult(NamedTuple):
+  """Output of `voxelize`; all arrays are numpy, V = max_voxels, P = number of input points.
+
+  coords: (V, 3) int32 (z, y, x); padded rows are 0.
+  mask: (V,) bool, True for real voxels (rows [0, num_voxels) are real, the rest padding).
+  num_points: (V,) int32 points per voxel.
+  point_voxel: (P,) int32 voxel slot of each point, -1 when dropped (non-finite, out of range
+    or over capacity).
+  mean: (V, F) float32 mean of every point feature over the voxel's points (0 for padding).
+  num_dropped_nonfinite: points dropped because a feature was NaN/inf.
+  num_dropped_capacity: points dropped because their voxel did not fit into `max_voxels`.
+  num_out_of_range: finite points outside the half-open range.
+  """
+
+  coords: np.ndarray
+  mask: np.ndarray
+  num_points: np.ndarray
+  point_voxel: np.ndarray
+  mean: np.ndarray
+  num_dropped_nonfinite: int
+  num_dropped_capacity: int
+  num_out_of_range: int
+
+
+def grid_size(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -> Tuple[int, int, int]:
+  """(X, Y, Z) number of voxels per axis: `round((max - min) / voxel)` (spconv / OpenPCDet)."""
+  pcr = np.asarray(point_cloud_range, dtype=np.float64)
+  vs = np.asarray(voxel_size, dtype=np.float64)
+  if pcr.shape != (6,):
+    raise ValueError(f"point_cloud_range must have 6 values (xmin,ymin,zmin,xmax,ymax,zmax), got shape {pcr.shape}")
+  if vs.shape != (3,):
+    raise ValueError(f"voxel_size must have 3 values (vx,vy,vz), got shape {vs.shape}")
+  if not np.all(np.isfinite(pcr)) or not np.all(np.isfinite(vs)):
+    raise ValueError("point_cloud_range and voxel_size must be finite")
+  if np.any(vs <= 0):
+    raise ValueError(f"voxel_size must be positive, got {vs.tolist()}")
+  if np.any(pcr[3:] <= pcr[:3]):
+    raise ValueError(f"point_cloud_range max must exceed min on every axis, got {pcr.tolist()}")
+  g = np.round((pcr[3:] - pcr[:3]) / vs).astype(np.int64)
+  if np.any(g < 1):
+    raise ValueError(f"grid size {g.tolist()} has an empty axis")
+  return int(g[0]), int(g[1]), int(g[2])
+
+
+def spatial_shape(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -> Tuple[int, int, int]:
+  """(Z, Y, X) sparse shape of the grid."""
+  gx, gy, gz = grid_size(point_cloud_range, voxel_size)
+  return gz, gy, gx
+
+
+_DENSE_TABLE_MAX_CELLS = 1 << 26
+
+
+def _unique_first_order(key: np.ndarray, num_cells: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Distinct keys in order of first appearance.
+
+  Returns (uniq (U,) keys ordered by first occurrence, first (U,) index of that occurrence,
+  slot (S,) position of each key in `uniq`). Uses a dense lookup table over the grid when it is
+  small enough (O(S + cells)), else a sort.
+  """
+  s = key.size
+  if num_cells <= _DENSE_TABLE_MAX_CELLS:
+    table = np.full(num_cells, s, np.int32)
+    # Smallest point index per cell (ufunc.at applies every update, so order does not matter).
+    np.minimum.at(table, key, np.arange(s, dtype=np.int32))
+    first = np.flatnonzero(table[key] == np.arange(s, dtype=np.int32))  # sorted by point index
+    uniq = key[first]
+    table[uniq] = np.arange(uniq.size, dtype=np.int32)                  # reuse as key -> slot
+    return uniq, first, table[key].astype(np.int64)
+  u, first, inv = np.unique(key, return_index=True, return_inverse=True)
+  order = np.argsort(first, kind="stable")
+  rank = np.empty_like(order)
+  rank[order] = np.arange(order.size)
+  return u[order], first[order], rank[inv]
+
+
+def voxelize(points: np.ndarray, point_cloud_range: Sequence[float], voxel_size: Sequence[float],
+             max_voxels: int) -> VoxelizationResult:
+  """Dynamic voxelization of one cloud.
+
+  Args:
+    points: (P, F) float array, F >= 3, columns x, y, z, ... (float64 is cast to float32).
+    point_cloud_range: (xmin, ymin, zmin, xmax, ymax, zmax), half-open.
+    voxel_size: (vx, vy, vz).
+    max_voxels: V, number of voxel slots in the output.
+
+  Returns:
+    A `VoxelizationResult` (see its docstring).
+  """
+  if not isinstance(points, np.ndarray):
+    points = np.asarray(points)
+  if points.ndim != 2:
+    raise ValueError(f"points must be 2-D (P, F), got shape {points.shape}")
+  if points.shape[1] < 3:
+    raise ValueError(f"points need at least 3 columns (x, y, z), got {points.shape[1]}")
+  if not np.issubdtype(points.dtype, np.floating):
+    raise ValueError(f"points must be a float array (float32), got dtype {points.dtype}")
+  if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
+    raise ValueError(f"max_voxels must be a positive int, got {max_voxels!r}")
+  max_voxels = int(max_voxels)
+  gx, gy, gz = grid_size(point_cloud_range, voxel_size)
+  pts = np.ascontiguousarray(points, dtype=np.float32)
+  num_p, num_f = pts.shape
+
+  coords = np.zeros((max_voxels, 3), np.int32)
+  mask = np.zeros((max_voxels,), bool)
+  num_points = np.zeros((max_voxels,), np.int32)
+  mean = np.zeros((max_voxels, num_f), np.float32)
+  point_voxel = np.full((num_p,), -1, np.int32)
+  if num_p == 0:
+    return VoxelizationResult(coords, mask, num_points, point_voxel, mean, 0, 0, 0)
+
+  # A float64 row sum is finite exactly when every float32 entry is (no overflow possible).
+  finite = np.isfinite(pts.sum(axis=1, dtype=np.float64))
+  num_nonfinite = int(num_p - np.count_nonzero(finite))
+  pcr_min = np.asarray(point_cloud_range[:3], np.float32)
+  vs = np.asarray(voxel_size, np.float32)
+  inside = finite
+  axes = []
+  with np.errstate(invalid="ignore", over="ignore"):
+    for a, g in enumerate((gx, gy, gz)):
+      i_f = np.floor((pts[:, a] - pcr_min[a]) / vs[a])  # float32, as spconv
+      inside = inside & (i_f >= 0) & (i_f < g)
+      axes.append(i_f)
+  num_out = int(np.count_nonzero(finite) - np.count_nonzero(inside))
+  sel = np.flatnonzero(inside)
+  if sel.size == 0:
+    return VoxelizationResult(coords, mask, num_points, point_voxel, mean, num_nonfinite, 0, num_out)
+
+  ix, iy, iz = (v[sel].astype(np.float64) for v in axes)
+  key = ((iz * gy + iy) * gx + ix).astype(np.int64)  # exact: keys < 2**53
+  uniq, first, slot = _unique_first_order(key, gx * gy * gz)
+  n_vox = min(int(uniq.size), max_voxels)
+  keep = slot < max_voxels
+  num_cap = int(sel.size - np.count_nonzero(keep))
+  if num_cap:
+    warnings.warn(f"voxelize: {uniq.size} voxels exceed max_voxels={max_voxels}; dropped "
+                  f"{uniq.size - max_voxels} voxels ({num_cap} points), keeping voxels in order of "
+                  "first point", RuntimeWarning, stacklevel=2)
+  kept_pts = sel[keep]
+  kept_slot = slot[keep]
+  point_voxel[kept_pts] = kept_slot.astype(np.int32)
+
+  vkey = uniq[:n_vox]
+  coords[:n_vox, 0] = vkey // (gy * gx)
+  coords[:n_vox, 1] = (vkey // gx) % gy
+  coords[:n_vox, 2] = vkey % gx
+  mask[:n_vox] = True
+  cnt = np.bincount(kept_slot, minlength=n_vox)[:n_vox]
+  num_points[:n_vox] = cnt
+  kp = pts[kept_pts].astype(np.float64)
+  for f in range(num_f):
+    mean[:n_vox, f] = np.bincount(kept_slot, weights=kp[:, f], minlength=n_vox)[:n_vox] / cnt
+  return VoxelizationResult(coords, mask, num_points, point_voxel, mean, num_nonfinite, num_cap, num_out)

@@ -1,0 +1,181 @@
+"""The paper's distillation losses (§III-D): box-aware Mamba feature KD and head KD.
+
+Box-aware feature KD:
+
+  L_KD^Mamba = 1/|I_common| * sum_{i in I_common} || F_T[i, :] - phi(F_S[i, :]) ||_2^2
+
+where I_common = I_T ∩ I_S are the voxel coordinates that are valid in both the teacher and the
+(projected) student voxel sets and, when box-aware, whose centres lie in the union of the sample's GT
+boxes. Voxels are matched by coordinates (batch, z, y, x), not by row: the two sets can differ because
+voxel diffusion generates different voxels. The loss is 0 (not NaN) when I_common is empty.
+
+Head KD (L_KD^head = w_cls L_cls + w_reg L_reg + w_hm L_hm, weights `config.distill.head_weights`):
+  * hm: mean squared difference of the sigmoid heatmaps (dense, every cell and class);
+  * cls / reg: each student proposal is matched to the teacher proposal of highest rotated BEV IoU
+    (TransFusion; pairs with IoU <= `min_iou` are ignored), or to the teacher query at the same index
+    (CenterHead, whose queries sit at the GT centres: `matching="index"`, mask = GT mask); cls is the
+    mean squared difference of the class sigmoids, reg the mean squared difference of the box codes
+    (each averaged over matched queries and channels). Teacher terms carry no gradient.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+
+from mambakd_jax.ops.boxes import points_in_any_box, rotated_iou_bev
+from mambakd_jax.ops.sparse import key_space, linear_key
+from mambakd_jax.ops.voxels import SparseVoxels
+
+_SENTINEL = jnp.iinfo(jnp.int32).max
+
+
+def level_voxel_size(base_voxel_size: Sequence[float], base_shape_zyx: Sequence[int],
+                     level_shape_zyx: Sequence[int]) -> Tuple[float, float, float]:
+  """Voxel size (x, y, z) of a downsampled grid: base size times the per-axis stride.
+
+  The stride of an axis is round(base / level) (grids are downsampled with ceil division).
+  """
+  if len(base_voxel_size) != 3 or len(base_shape_zyx) != 3 or len(level_shape_zyx) != 3:
+    raise ValueError("voxel size and both shapes need 3 entries")
+  out = []
+  for axis_xyz in range(3):
+    zyx = 2 - axis_xyz
+    stride = max(1, int(round(base_shape_zyx[zyx] / max(level_shape_zyx[zyx], 1))))
+    out.append(float(base_voxel_size[axis_xyz]) * stride)
+  return tuple(out)
+
+
+def voxel_centres(coords: jax.Array, voxel_size: Sequence[float], pc_range: Sequence[float]) -> jax.Array:
+  """(N, 3) metric xyz centres of (N, 4) (batch, z, y, x) voxel coords: (idx + 0.5) * size + pc_min."""
+  size = jnp.asarray(voxel_size, jnp.float32)
+  lo = jnp.asarray(pc_range[:3], jnp.float32)
+  xyz = coords[:, jnp.array([3, 2, 1])].astype(jnp.float32)
+  return (xyz + 0.5) * size + lo
+
+
+def voxels_in_boxes(voxels: SparseVoxels, gt_boxes: jax.Array, gt_mask: jax.Array,
+                    voxel_size: Sequence[float], pc_range: Sequence[float]) -> jax.Array:
+  """(N,) bool: valid voxel whose centre lies inside one of its own sample's (unmasked) GT boxes.
+
+  gt_boxes: (B, M, 7+); gt_mask: (B, M).
+  """
+  if gt_boxes.ndim != 3 or gt_boxes.shape[-1] < 7 or gt_mask.shape != gt_boxes.shape[:2]:
+    raise ValueError(f"gt_boxes must be (B, M, 7+) and gt_mask (B, M); got {gt_boxes.shape}, {gt_mask.shape}")
+  if gt_boxes.shape[0] != voxels.batch_size:
+    raise ValueError(f"gt_boxes batch {gt_boxes.shape[0]} != voxels.batch_size {voxels.batch_size}")
+  centres = voxel_centres(voxels.coords, voxel_size, pc_range)
+  batch = voxels.coords[:, 0]
+  inside = jnp.zeros(voxels.mask.shape, bool)
+  for b in range(voxels.batch_size):   # static, small: one (N, M) test per sample
+    inside = inside | (points_in_any_box(centres, gt_boxes[b, :, :7], gt_mask[b]) & (batch == b))
+  return inside & voxels.mask
+
+
+def match_voxels(teacher_coords: jax.Array, teacher_sel: jax.Array, student_coords: jax.Array,
+                 student_sel: jax.Array, spatial_shape: Sequence[int], batch_size: int
+                 ) -> Tuple[jax.Array, jax.Array]:
+  """For each student row, the teacher row with the same coordinates among selected rows.
+
+  Sorted linear keys of the selected teacher rows + searchsorted.
+  Returns (index (Ns,) int32 into the teacher rows, matched (Ns,) bool). Unmatched rows get index 0.
+  """
+  key_space(spatial_shape, batch_size)   # raises if the keys would overflow int32
+  tk = jnp.where(teacher_sel, linear_key(teacher_coords, spatial_shape), _SENTINEL)
+  sk = linear_key(student_coords, spatial_shape)
+  order = jnp.argsort(tk)
+  sorted_k = tk[order]
+  pos = jnp.clip(jnp.searchsorted(sorted_k, sk), 0, tk.shape[0] - 1)
+  matched = student_sel & (sorted_k[pos] == sk)
+  idx = jnp.where(matched, order[pos], 0).astype(jnp.int32)
+  return idx, matched
+
+
+def box_aware_feature_kd(teacher: SparseVoxels, student_projected: SparseVoxels, gt_boxes: jax.Array,
+                         gt_mask: jax.Array, voxel_size: Sequence[float], pc_range: Sequence[float],
+                         box_aware: bool = True) -> Tuple[jax.Array, jax.Array]:
+  """L_KD^Mamba (the paper's equation) and |I_common|.
+
+  Args:
+    teacher: teacher voxels (Nt, C_T) of the distilled backbone level (no gradient flows into it).
+    student_projected: student voxels of the same level with features already mapped by phi to C_T.
+    gt_boxes: (B, M, 7+) GT boxes; gt_mask: (B, M).
+    voxel_size: (x, y, z) metric size of one voxel at this level; pc_range: 6 floats.
+    box_aware: False = all common valid voxels (the "naive" variant).
+  Returns:
+    (loss () float32, num_common () int32).
+  """
+  if teacher.num_channels != student_projected.num_channels:
+    raise ValueError(f"projected student width {student_projected.num_channels} != teacher width "
+                     f"{teacher.num_channels}; project the student features with phi first")
+  if tuple(teacher.spatial_shape) != tuple(student_projected.spatial_shape):
+    raise ValueError(f"teacher grid {teacher.spatial_shape} != student grid {student_projected.spatial_shape}")
+  if teacher.batch_size != student_projected.batch_size:
+    raise ValueError(f"teacher batch {teacher.batch_size} != student batch {student_projected.batch_size}")
+  if box_aware:
+    t_sel = voxels_in_boxes(teacher, gt_boxes, gt_mask, voxel_size, pc_range)
+    s_sel = voxels_in_boxes(student_projected, gt_boxes, gt_mask, voxel_size, pc_range)
+  else:
+    t_sel, s_sel = teacher.mask, student_projected.mask
+  idx, matched = match_voxels(teacher.coords, t_sel, student_projected.coords, s_sel,
+                              teacher.spatial_shape, teacher.batch_size)
+  ft = jax.lax.stop_gradient(teacher.features)[idx].astype(jnp.float32)
+  fs = student_projected.features.astype(jnp.float32)
+  sq = jnp.sum(jnp.square(ft - fs), axis=-1)
+  count = jnp.sum(matched.astype(jnp.int32))
+  loss = jnp.sum(jnp.where(matched, sq, 0.0)) / jnp.maximum(count, 1).astype(jnp.float32)
+  return loss, count
+
+
+def heatmap_kd(teacher_logits: jax.Array, student_logits: jax.Array) -> jax.Array:
+  """Dense heatmap KD: mean over (B, H, W, K) of (sigmoid(s) - sigmoid(t))^2."""
+  if teacher_logits.shape != student_logits.shape:
+    raise ValueError(f"heatmap shapes differ: teacher {teacher_logits.shape}, student {student_logits.shape}")
+  t = jax.nn.sigmoid(jax.lax.stop_gradient(teacher_logits).astype(jnp.float32))
+  s = jax.nn.sigmoid(student_logits.astype(jnp.float32))
+  return jnp.mean(jnp.square(s - t))
+
+
+def match_by_iou(teacher_boxes: jax.Array, student_boxes: jax.Array, teacher_mask: Optional[jax.Array] = None,
+                 student_mask: Optional[jax.Array] = None, min_iou: float = 0.0
+                 ) -> Tuple[jax.Array, jax.Array, jax.Array]:
+  """Per sample, each student box's highest-BEV-IoU teacher box.
+
+  teacher_boxes (B, Qt, 7+), student_boxes (B, Qs, 7+). Returns (index (B, Qs) int32,
+  matched (B, Qs) bool: best IoU > min_iou and both valid, best IoU (B, Qs)).
+  """
+  if teacher_boxes.ndim != 3 or student_boxes.ndim != 3:
+    raise ValueError(f"boxes must be (B, Q, 7+); got {teacher_boxes.shape}, {student_boxes.shape}")
+  tb = jax.lax.stop_gradient(teacher_boxes).astype(jnp.float32)
+  sb = jax.lax.stop_gradient(student_boxes).astype(jnp.float32)
+  iou = jax.vmap(rotated_iou_bev)(sb, tb)                      # (B, Qs, Qt)
+  if teacher_mask is not None:
+    iou = jnp.where(teacher_mask[:, None, :], iou, -1.0)
+  best = jnp.argmax(iou, axis=-1).astype(jnp.int32)
+  best_iou = jnp.max(iou, axis=-1)
+  matched = best_iou > min_iou
+  if student_mask is not None:
+    matched = matched & student_mask
+  return best, matched, best_iou
+
+
+def query_kd(teacher_logits: jax.Array, teacher_codes: jax.Array, student_logits: jax.Array,
+             student_codes: jax.Array, index: jax.Array, matched: jax.Array) -> Dict[str, jax.Array]:
+  """cls / reg KD over matched queries.
+
+  teacher_logits (B, Qt, K), teacher_codes (B, Qt, D), student_* (B, Qs, K / D), index (B, Qs) into Qt,
+  matched (B, Qs). Returns {"cls", "reg", "num_matched"}; 0 when nothing matched.
+  """
+  if teacher_logits.shape[-1] != student_logits.shape[-1] or teacher_codes.shape[-1] != student_codes.shape[-1]:
+    raise ValueError(f"query channel mismatch: logits {teacher_logits.shape} vs {student_logits.shape}, "
+                     f"codes {teacher_codes.shape} vs {student_codes.shape}")
+  take = lambda x: jnp.take_along_axis(jax.lax.stop_gradient(x), index[..., None], axis=1)
+  tl, tc = take(teacher_logits.astype(jnp.float32)), take(teacher_codes.astype(jnp.float32))
+  m = matched.astype(jnp.float32)
+  n = jnp.maximum(jnp.sum(m), 1.0)
+  cls_sq = jnp.mean(jnp.square(jax.nn.sigmoid(student_logits.astype(jnp.float32)) - jax.nn.sigmoid(tl)), -1)
+  reg_sq = jnp.mean(jnp.square(student_codes.astype(jnp.float32) - tc), -1)
+  return {"cls": jnp.sum(cls_sq * m) / n, "reg": jnp.sum(reg_sq * m) / n,
+          "num_matched": jnp.sum(matched.astype(jnp.int32))}

@@ -1,0 +1,139 @@
+"""The jitted Mamba adaptive distillation step: L = L_gt + alpha * L_KD^Mamba + beta * L_KD^head.
+
+The teacher runs in **eval mode** (`train=False`: BatchNorm running statistics, no drop-path) on the same
+batch, and its outputs are wrapped in `stop_gradient`; its variables are an argument of the step, never
+updated. The student runs in train mode; the projector phi's parameters are part of the student train
+state (`state.params = {"detector": ..., "projector": ...}`), so one optimizer updates both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mambakd_jax.distill import losses as kdl
+from mambakd_jax.models.outputs import DetectorOutput
+from mambakd_jax.ops.voxels import SparseVoxels
+from mambakd_jax.train.state import TrainState
+
+
+@dataclasses.dataclass(frozen=True)
+class DistillSpec:
+  """Static settings of the KD losses (from config.distill and config.data / config.model)."""
+
+  alpha: float = 1.0
+  beta: float = 0.5
+  box_aware: bool = True
+  feature_source: str = "final"
+  head_weights: Tuple[Tuple[str, float], ...] = (("cls", 1.0), ("reg", 1.0), ("hm", 1.0))
+  voxel_size: Tuple[float, float, float] = (0.4, 0.4, 0.25)
+  point_cloud_range: Tuple[float, ...] = (-25.6, -25.6, -3.0, 25.6, 25.6, 1.0)
+  head_type: str = "transfusion"
+  head_stride: float = 2.0
+  min_iou: float = 0.0
+
+  @classmethod
+  def from_config(cls, config) -> "DistillSpec":
+    k = config.distill
+    return cls(alpha=float(k.alpha), beta=float(k.beta), box_aware=bool(k.box_aware),
+               feature_source=str(k.feature_source),
+               head_weights=tuple(sorted((str(a), float(b)) for a, b in dict(k.head_weights).items())),
+               voxel_size=tuple(float(v) for v in config.data.voxel_size),
+               point_cloud_range=tuple(float(v) for v in config.data.point_cloud_range),
+               head_type=str(config.model.head.type), head_stride=float(config.model.head.feature_map_stride))
+
+  def base_shape(self) -> Tuple[int, int, int]:
+    """(Z, Y, X) of the input voxel grid."""
+    r, v = self.point_cloud_range, self.voxel_size
+    return tuple(int(round((r[3 + a] - r[a]) / v[a])) for a in (2, 1, 0))
+
+
+def select_level(out: DetectorOutput, source: str) -> SparseVoxels:
+  """The distilled voxel set: "final" = out.voxels, "block<i>" = out.block_voxels[i]."""
+  if source == "final":
+    return out.voxels
+  if source.startswith("block"):
+    try:
+      i = int(source[5:])
+    except ValueError:
+      i = -1
+    if 0 <= i < len(out.block_voxels):
+      return out.block_voxels[i]
+    raise ValueError(f"feature_source {source!r}: the backbone exposes blocks 0..{len(out.block_voxels) - 1}")
+  raise ValueError(f"feature_source must be 'final' or 'block<i>', got {source!r}")
+
+
+def kd_losses(spec: DistillSpec, projector, projector_params, teacher_out: DetectorOutput,
+              student_out: DetectorOutput, batch: Mapping[str, jax.Array], train: bool = True,
+              rng: Optional[jax.Array] = None) -> Dict[str, jax.Array]:
+  """All KD terms: kd_feat (L_KD^Mamba), kd_hm / kd_cls / kd_reg, kd_head (weighted sum), counts."""
+  t_vox = select_level(teacher_out, spec.feature_source)
+  s_vox = select_level(student_out, spec.feature_source)
+  rngs = {"dropout": rng} if (train and rng is not None) else {}
+  proj = projector.apply({"params": projector_params}, s_vox, train, rngs=rngs)
+  vsize = kdl.level_voxel_size(spec.voxel_size, spec.base_shape(), t_vox.spatial_shape)
+  feat, n_common = kdl.box_aware_feature_kd(t_vox, proj, batch["gt_boxes"], batch["gt_mask"], vsize,
+                                            spec.point_cloud_range, spec.box_aware)
+  th, sh = teacher_out.head, student_out.head
+  hm = kdl.heatmap_kd(th.heatmap, sh.heatmap)
+  from mambakd_jax.models.heads.targets import decode_boxes
+  dec = lambda codes: decode_boxes(codes, spec.point_cloud_range, spec.voxel_size, spec.head_stride)
+  s_mask = None
+  if spec.head_type == "center" and sh.query_boxes.shape[1] == batch["gt_mask"].shape[1]:
+    # CenterHead: the student's queries sit at the GT centres in train mode; padded GT rows are ignored.
+    s_mask = batch["gt_mask"]
+  idx, matched, _ = kdl.match_by_iou(dec(th.query_boxes), dec(sh.query_boxes), None, s_mask, spec.min_iou)
+  q = kdl.query_kd(th.query_logits, th.query_boxes, sh.query_logits, sh.query_boxes, idx, matched)
+  w = dict(spec.head_weights)
+  head = w.get("cls", 1.0) * q["cls"] + w.get("reg", 1.0) * q["reg"] + w.get("hm", 1.0) * hm
+  return {"kd_feat": feat, "kd_num_common": n_common, "kd_hm": hm, "kd_cls": q["cls"], "kd_reg": q["reg"],
+          "kd_num_matched": q["num_matched"], "kd_head": head}
+
+
+def init_projector(projector, student_apply: Callable, student_variables, batch, rng: jax.Array,
+                   feature_source: str = "final") -> Any:
+  """Initial projector params, from the student's voxel set on an example batch."""
+  out, _ = student_apply(student_variables, batch, False, rng)
+  return projector.init({"params": rng, "dropout": rng}, select_level(out, feature_source), False)["params"]
+
+
+def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
+                      lr_fn: Optional[Callable] = None) -> Callable:
+  """distill_step(student_state, teacher_variables, batch) -> (student_state, metrics); jit it."""
+
+  def distill_step(state: TrainState, teacher_variables, batch: Dict[str, jax.Array]):
+    rng, step_rng = jax.random.split(state.rng)
+    t_out, _ = teacher_fns.apply(teacher_variables, batch, False, step_rng)
+    t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
+    p_rng = jax.random.fold_in(step_rng, 101)
+
+    def loss_of(params):
+      s_out, bs = student_fns.apply({"params": params["detector"], "batch_stats": state.batch_stats}, batch,
+                                    True, step_rng)
+      l_gt, gt_metrics = student_fns.loss(s_out, batch)
+      kd = kd_losses(spec, projector, params["projector"], t_out, s_out, batch, True, p_rng)
+      total = l_gt + spec.alpha * kd["kd_feat"] + spec.beta * kd["kd_head"]
+      return total, (gt_metrics, kd, l_gt, bs)
+
+    (loss, (gt_metrics, kd, l_gt, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+    new = state.apply_gradients_if_finite(grads, loss, bs, rng)
+    metrics = dict(gt_metrics)
+    metrics.update(kd)
+    metrics.update(loss=loss, loss_gt=l_gt, grad_norm=optax.global_norm(grads),
+                   grad_norm_projector=optax.global_norm(grads["projector"]),
+                   nonfinite_in_row=new.nonfinite_in_row, nonfinite_total=new.nonfinite_total)
+    if lr_fn is not None:
+      metrics["lr"] = lr_fn(state.step)
+    return new, metrics
+
+  return distill_step
+
+
+def distill_step(student_state: TrainState, teacher_variables, batch, *, student_fns, teacher_fns, projector,
+                 spec: DistillSpec):
+  """Un-jitted functional form (the contract's name); prefer `jax.jit(make_distill_step(...))`."""
+  return make_distill_step(student_fns, teacher_fns, projector, spec)(student_state, teacher_variables, batch)

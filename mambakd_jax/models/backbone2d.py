@@ -1,0 +1,111 @@
+"""BEV 2D backbone: OpenPCDet's BaseBEVResBackbone (as used by DSVT and LION), channel-last."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+# PyTorch BatchNorm2d(eps=1e-3, momentum=0.01) == flax momentum 0.99 (running-average decay).
+_BN_EPS = 1e-3
+_BN_MOMENTUM = 0.99
+
+
+def _bn(train: bool, name: str) -> nn.BatchNorm:
+  return nn.BatchNorm(use_running_average=not train, momentum=_BN_MOMENTUM, epsilon=_BN_EPS, name=name)
+
+
+class BasicBlock(nn.Module):
+  """ResNet basic block: conv3x3(stride) BN ReLU conv3x3 BN (+ identity or 1x1-conv/BN shortcut) ReLU."""
+
+  features: int
+  stride: int = 1
+  downsample: bool = False
+
+  @nn.compact
+  def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    """x (B, H, W, C) -> (B, H/stride, W/stride, features)."""
+    s = (self.stride, self.stride)
+    y = nn.Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)), use_bias=False, name="conv1")(x)
+    y = nn.relu(_bn(train, "bn1")(y))
+    y = nn.Conv(self.features, (3, 3), (1, 1), padding=((1, 1), (1, 1)), use_bias=False, name="conv2")(y)
+    y = _bn(train, "bn2")(y)
+    if self.downsample:
+      idt = nn.Conv(self.features, (1, 1), s, padding="VALID", use_bias=False, name="down_conv")(x)
+      idt = _bn(train, "down_bn")(idt)
+    else:
+      if x.shape[-1] != self.features or self.stride != 1:
+        raise ValueError(f"BasicBlock without downsample needs C_in == features and stride 1; got "
+                         f"C_in={x.shape[-1]}, features={self.features}, stride={self.stride}")
+      idt = x
+    return nn.relu(y + idt)
+
+
+class BaseBEVResBackbone(nn.Module):
+  """Multi-level residual BEV backbone with per-level up/down-sampling and concatenation.
+
+  Level i: BasicBlock(F_i, stride S_i, downsample) then layer_nums[i] BasicBlock(F_i); levels run
+  in sequence. Deblock i: stride u >= 1 -> ConvTranspose(kernel u, stride u); u < 1 -> Conv(kernel
+  1/u, stride 1/u); each without bias, then BN + ReLU. Output = concat of the deblocks.
+  With the LION config (strides 1,2,2; upsample 0.5,1,2) (B, H, W, C) -> (B, H/2, W/2, sum(U)).
+  """
+
+  layer_nums: Sequence[int]
+  layer_strides: Sequence[int]
+  num_filters: Sequence[int]
+  upsample_strides: Sequence[float]
+  num_upsample_filters: Sequence[int]
+
+  @property
+  def out_channels(self) -> int:
+    return int(sum(self.num_upsample_filters))
+
+  @property
+  def out_stride(self) -> float:
+    """Output cell size in input cells (2 for the LION config)."""
+    return float(self.layer_strides[0]) / float(self.upsample_strides[0])
+
+  def _check(self) -> None:
+    n = len(self.layer_nums)
+    lens = {"layer_strides": len(self.layer_strides), "num_filters": len(self.num_filters),
+            "upsample_strides": len(self.upsample_strides),
+            "num_upsample_filters": len(self.num_upsample_filters)}
+    for k, v in lens.items():
+      if v != n:
+        raise ValueError(f"BaseBEVResBackbone: len({k})={v} must equal len(layer_nums)={n}")
+    for u in self.upsample_strides:
+      if u <= 0:
+        raise ValueError(f"upsample_strides must be positive, got {list(self.upsample_strides)}")
+      if u < 1 and abs(1.0 / u - round(1.0 / u)) > 1e-6:
+        raise ValueError(f"upsample stride {u} < 1 must be 1/integer")
+      if u >= 1 and abs(u - round(u)) > 1e-6:
+        raise ValueError(f"upsample stride {u} >= 1 must be an integer")
+
+  @nn.compact
+  def __call__(self, x: jax.Array, train: bool) -> jax.Array:
+    """x (B, H, W, C) -> (B, H', W', sum(num_upsample_filters))."""
+    self._check()
+    if x.ndim != 4:
+      raise ValueError(f"BEV input must be (B, H, W, C), got shape {x.shape}")
+    ups = []
+    for i, (n, s, f) in enumerate(zip(self.layer_nums, self.layer_strides, self.num_filters)):
+      x = BasicBlock(f, s, downsample=True, name=f"level{i}_block0")(x, train)
+      for j in range(n):
+        x = BasicBlock(f, 1, downsample=False, name=f"level{i}_block{j + 1}")(x, train)
+      u = self.upsample_strides[i]
+      uf = self.num_upsample_filters[i]
+      if u >= 1:
+        k = int(round(u))
+        y = nn.ConvTranspose(uf, (k, k), (k, k), padding="VALID", use_bias=False, name=f"deblock{i}_conv")(x)
+      else:
+        k = int(round(1.0 / u))
+        y = nn.Conv(uf, (k, k), (k, k), padding="VALID", use_bias=False, name=f"deblock{i}_conv")(x)
+      y = nn.relu(_bn(train, f"deblock{i}_bn")(y))
+      ups.append(y)
+    shapes = {tuple(u.shape[1:3]) for u in ups}
+    if len(shapes) != 1:
+      raise ValueError(f"BaseBEVResBackbone deblock outputs have different sizes {sorted(shapes)}: the "
+                       f"input H, W must be divisible by the product of layer_strides")
+    return jnp.concatenate(ups, axis=-1)

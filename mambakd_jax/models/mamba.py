@@ -1,0 +1,243 @@
+"""The bidirectional Mamba block as LION uses it (Vim style), flax linen.
+
+Block (post-norm residual):  x <- x + DropPath(LayerNorm(Mamba(x)))
+
+Mamba (d_inner = expand * d_model, dt_rank = ceil(d_model / 16)):
+  in_proj (shared, no bias)   d_model -> 2 d_inner, split into x and z
+  per direction (forward: conv1d, x_proj, dt_proj, A_log, D; backward: the same names + "_b"):
+    u  = silu(depthwise conv over L (k = d_conv, with bias))   causal forward, anti-causal backward
+    x_proj (no bias) u -> (dt_low, B, C);  delta = softplus(dt_proj(dt_low)) (kernel + bias),
+    y = selective_scan(u, delta, -exp(A_log), B, C, D, z)
+    the backward direction scans from the end (reverse=True) over the same tokens, i.e. exactly
+    the forward computation on the sequence flipped along L (x and z), flipped back.
+  out_proj (shared, no bias)  d_inner -> d_model applied to y_fwd + y_bwd.
+
+Padding. Tokens with mask False are inert: they never influence a valid token (not through the
+scan, not through either convolution) and the block outputs 0 at their positions. The valid
+tokens of each group are first packed to the front in their original order (an O(L) stable
+partition, no sort), so every convolution window sees the previous / next *valid* tokens, and a
+sequence gives the same result whether or not padding tokens are interleaved with it.
+
+Initialisation follows mamba-ssm: dt_proj.kernel ~ U(+-dt_rank^-0.5), dt_proj.bias = inverse
+softplus of dt ~ logUniform[dt_min, dt_max] floored at dt_init_floor, A_log = log(1..d_state) per
+channel, D = 1; Linear / Conv1d weights use PyTorch's default U(+-1/sqrt(fan_in)). LION leaves
+dt_proj_b at PyTorch's Linear default; `lion_dt_proj_b_init=True` reproduces that.
+Parameter names: in_proj, out_proj, conv1d, conv1d_b, x_proj, x_proj_b, dt_proj, dt_proj_b,
+A_log, A_b_log, D, D_b, norm (LayerNorm scale / bias).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Tuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mambakd_jax.ops.scan import selective_scan
+
+Array = jax.Array
+
+
+def torch_linear_init(fan_in_axes: Tuple[int, ...] = (-2,)):
+  """PyTorch nn.Linear / nn.Conv default weight init: U(+-1/sqrt(fan_in))."""
+  return nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform", in_axis=fan_in_axes)
+
+
+def _uniform(bound: float):
+  def init(key, shape, dtype=jnp.float32):
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+  return init
+
+
+def dt_bias_init(dt_min: float = 1e-3, dt_max: float = 0.1, dt_init_floor: float = 1e-4):
+  """mamba-ssm's dt bias: inverse softplus of dt ~ logUniform[dt_min, dt_max], floored."""
+  def init(key, shape, dtype=jnp.float32):
+    r = jax.random.uniform(key, shape, jnp.float32)
+    dt = jnp.exp(r * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min))
+    dt = jnp.maximum(dt, dt_init_floor)
+    return (dt + jnp.log(-jnp.expm1(-dt))).astype(dtype)
+  return init
+
+
+def a_log_init(d_inner: int, d_state: int):
+  """S4D-real: A_log[d, n] = log(n + 1)."""
+  def init(key, shape, dtype=jnp.float32):
+    del key
+    if tuple(shape) != (d_inner, d_state):
+      raise ValueError(f"A_log shape {shape} != {(d_inner, d_state)}")
+    a = np.tile(np.arange(1, d_state + 1, dtype=np.float64)[None], (d_inner, 1))
+    return jnp.asarray(np.log(a), dtype)
+  return init
+
+
+def dt_rank_of(d_model: int) -> int:
+  return int(math.ceil(d_model / 16))
+
+
+def mamba_block_param_count(d_model: int, d_state: int = 16, d_conv: int = 4,
+                            expand: int = 2) -> int:
+  """Closed-form parameter count of `MambaBlock` (LayerNorm included)."""
+  d_inner = expand * d_model
+  dt_rank = dt_rank_of(d_model)
+  per_direction = (d_inner * d_conv + d_inner             # conv1d kernel + bias
+                   + d_inner * (dt_rank + 2 * d_state)    # x_proj
+                   + dt_rank * d_inner + d_inner          # dt_proj kernel + bias
+                   + d_inner * d_state + d_inner)         # A_log, D
+  return d_model * 2 * d_inner + d_inner * d_model + 2 * per_direction + 2 * d_model
+
+
+def pack_valid_first(mask: Array) -> Tuple[Array, Array]:
+  """Stable partition of each row: valid positions first, in order, then padding.
+
+  Args:
+    mask: (G, L) bool.
+  Returns:
+    dest: (G, L) int32, the packed slot of each position (a permutation of 0..L-1 per row).
+    packed_mask: (G, L) bool, True on the first count(valid) slots.
+  """
+  m = mask.astype(jnp.int32)
+  n_valid = jnp.sum(m, axis=1, keepdims=True)
+  rank_valid = jnp.cumsum(m, axis=1) - 1
+  rank_pad = jnp.cumsum(1 - m, axis=1) - 1
+  dest = jnp.where(mask, rank_valid, n_valid + rank_pad).astype(jnp.int32)
+  packed_mask = jnp.arange(mask.shape[1])[None, :] < n_valid
+  return dest, packed_mask
+
+
+def _pack(x: Array, dest: Array) -> Array:
+  """x (G, L, C) -> packed (G, L, C) with packed[g, dest[g, t]] = x[g, t]."""
+  g = jnp.arange(x.shape[0])[:, None]
+  return jnp.zeros_like(x).at[g, dest].set(x, unique_indices=True)
+
+
+def _unpack(y: Array, dest: Array) -> Array:
+  """Inverse of `_pack`: out[g, t] = y[g, dest[g, t]]."""
+  return jnp.take_along_axis(y, dest[..., None], axis=1)
+
+
+def depthwise_conv1d(x: Array, kernel: Array, bias: Array, anti_causal: bool = False) -> Array:
+  """Depthwise conv over L, output length L, zero padding.
+
+  Causal: out[t] = sum_k kernel[k] * x[t - (K-1) + k] (PyTorch Conv1d with K-1 left padding).
+  Anti-causal: out[t] = sum_k kernel[k] * x[t + (K-1) - k], i.e. the causal conv of the
+  L-flipped sequence, flipped back.
+
+  Args:
+    x: (G, L, C); kernel: (K, C); bias: (C,).
+  Returns:
+    (G, L, C).
+  """
+  k_size = kernel.shape[0]
+  length = x.shape[1]
+  pad = ((0, 0), (k_size - 1, 0), (0, 0)) if not anti_causal else ((0, 0), (0, k_size - 1), (0, 0))
+  xp = jnp.pad(x, pad)
+  out = jnp.zeros_like(x) + bias
+  for k in range(k_size):
+    start = k if not anti_causal else k_size - 1 - k
+    out = out + kernel[k] * jax.lax.dynamic_slice_in_dim(xp, start, length, axis=1)
+  return out
+
+
+class DepthwiseConv1D(nn.Module):
+  """Depthwise Conv1d with bias; params kernel (K, C), bias (C,)."""
+  features: int
+  kernel_size: int
+  anti_causal: bool = False
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    bound = 1.0 / math.sqrt(self.kernel_size)  # fan_in = (C / groups) * K = K
+    kernel = self.param("kernel", _uniform(bound), (self.kernel_size, self.features))
+    bias = self.param("bias", _uniform(bound), (self.features,))
+    return depthwise_conv1d(x, kernel.astype(x.dtype), bias.astype(x.dtype), self.anti_causal)
+
+
+class DropPath(nn.Module):
+  """Stochastic depth per sample (axis 0); rng stream 'dropout'."""
+  rate: float
+
+  @nn.compact
+  def __call__(self, x: Array, deterministic: bool) -> Array:
+    if deterministic or self.rate <= 0.0:
+      return x
+    keep = 1.0 - self.rate
+    key = self.make_rng("dropout")
+    shape = (x.shape[0],) + (1,) * (x.ndim - 1)
+    m = jax.random.bernoulli(key, keep, shape)
+    return jnp.where(m, x / keep, jnp.zeros((), x.dtype))
+
+
+class MambaBlock(nn.Module):
+  """Bidirectional Mamba + post-norm residual. __call__: x (G, L, C), mask (G, L) -> (G, L, C)."""
+  d_model: int
+  d_state: int = 16
+  d_conv: int = 4
+  expand: int = 2
+  drop_path: float = 0.2
+  scan_method: str = "auto"
+  dt_min: float = 1e-3
+  dt_max: float = 0.1
+  dt_init_floor: float = 1e-4
+  lion_dt_proj_b_init: bool = False
+  norm_epsilon: float = 1e-5
+
+  def _direction(self, x_in: Array, z: Array, mask: Optional[Array], suffix: str,
+                 backward: bool) -> Array:
+    d_inner = self.expand * self.d_model
+    dt_rank = dt_rank_of(self.d_model)
+    u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, name=f"conv1d{suffix}")(x_in)
+    u = jax.nn.silu(u)
+    x_dbl = nn.Dense(dt_rank + 2 * self.d_state, use_bias=False, kernel_init=torch_linear_init(),
+                     name=f"x_proj{suffix}")(u)
+    dt_low = x_dbl[..., :dt_rank]
+    b_mat = x_dbl[..., dt_rank:dt_rank + self.d_state]
+    c_mat = x_dbl[..., dt_rank + self.d_state:]
+    if backward and self.lion_dt_proj_b_init:
+      k_init, b_init = torch_linear_init(), _uniform(1.0 / math.sqrt(dt_rank))
+    else:
+      k_init = _uniform(dt_rank ** -0.5)
+      b_init = dt_bias_init(self.dt_min, self.dt_max, self.dt_init_floor)
+    delta = nn.Dense(d_inner, use_bias=True, kernel_init=k_init, bias_init=b_init,
+                     name=f"dt_proj{suffix}")(dt_low)
+    a_name = "A_b_log" if backward else "A_log"
+    d_name = "D_b" if backward else "D"
+    a_log = self.param(a_name, a_log_init(d_inner, self.d_state), (d_inner, self.d_state))
+    d_skip = self.param(d_name, nn.initializers.ones, (d_inner,))
+    a = -jnp.exp(a_log.astype(jnp.float32))
+    return selective_scan(u, delta, a, b_mat, c_mat, d_skip, z, None, True, mask=mask,
+                          reverse=backward, method=self.scan_method)
+
+  @nn.compact
+  def __call__(self, x: Array, mask: Optional[Array] = None, deterministic: bool = True) -> Array:
+    if x.ndim != 3 or x.shape[-1] != self.d_model:
+      raise ValueError(f"MambaBlock: x must be (G, L, d_model={self.d_model}), got {x.shape}")
+    if mask is not None:
+      if tuple(mask.shape) != tuple(x.shape[:2]):
+        raise ValueError(f"MambaBlock: mask must have shape {x.shape[:2]}, got {mask.shape}")
+      if mask.dtype != jnp.bool_:
+        raise ValueError(f"MambaBlock: mask must be bool, got {mask.dtype}")
+    d_inner = self.expand * self.d_model
+    if mask is not None:
+      dest, pmask = pack_valid_first(mask)
+      xp = _pack(x, dest)
+    else:
+      dest, pmask, xp = None, None, x
+    xz = nn.Dense(2 * d_inner, use_bias=False, kernel_init=torch_linear_init(),
+                  name="in_proj")(xp)
+    x_in, z = xz[..., :d_inner], xz[..., d_inner:]
+    if pmask is not None:
+      x_in = jnp.where(pmask[..., None], x_in, jnp.zeros((), x_in.dtype))
+    y_f = self._direction(x_in, z, pmask, "", backward=False)
+    y_b = self._direction(x_in, z, pmask, "_b", backward=True)
+    out = nn.Dense(self.d_model, use_bias=False, kernel_init=torch_linear_init(),
+                   name="out_proj")(y_f + y_b)
+    out = nn.LayerNorm(epsilon=self.norm_epsilon, name="norm")(out)
+    out = DropPath(self.drop_path, name="drop_path")(out, deterministic)
+    out = xp + out
+    if pmask is not None:
+      out = jnp.where(pmask[..., None], out, jnp.zeros((), out.dtype))
+      out = _unpack(out, dest)
+    return out

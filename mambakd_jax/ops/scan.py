@@ -1,0 +1,234 @@
+"""Selective scan (the S6 recurrence of Mamba) in JAX, channel-last.
+
+The math is mamba-ssm's `selective_scan_ref`:
+
+  dt_t = delta_t (+ delta_bias) (-> softplus if `delta_softplus`)
+  h_t  = exp(dt_t * A) * h_{t-1} + dt_t * B_t * u_t        h: (batch, d_inner, d_state)
+  y_t  = C_t . h_t + D * u_t
+  y    = y * silu(z)
+
+Shapes: u, delta, z (batch, L, d_inner); B, C (batch, L, d_state); A (d_inner, d_state);
+D, delta_bias (d_inner,); mask (batch, L) bool. Returns y (batch, L, d_inner) in u's dtype.
+The recurrence runs in float32 (float64 when the inputs are float64).
+
+Masked positions (mask False) are inert: their step has decay 1 and input 0, so the state passes
+through them unchanged, and their outputs are 0. `reverse=True` runs the recurrence from the end
+of the sequence (h_t depends on t..L-1), with no flipped copies of the inputs.
+
+Methods:
+  "sequential"  plain `lax.scan` over L with a (batch, d_inner, d_state) carry: the reference.
+  "associative" `lax.associative_scan` over (decay, input) pairs inside chunks of `_ASSOC_CHUNK`
+                steps, the state carried across chunks by an outer `lax.scan`; each chunk is
+                rematerialised under autodiff, so memory stays O(batch*chunk*d_inner*d_state).
+                The right form for GPU/TPU.
+  "fused"       CPU variant: `lax.scan` with the discretisation fused into the step, the state
+                laid out (batch, d_state, d_inner) so the minor axis is the wide, contiguous one,
+                the readout C_t.h_t a batched dot, and chunk-level rematerialisation (the
+                backward pass stores one state per `_FUSED_CHUNK` steps, never B*L*D*N).
+  "auto"        "fused" on CPU, "associative" on GPU/TPU.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+METHODS = ("auto", "sequential", "associative", "fused")
+_ASSOC_CHUNK = 128
+_FUSED_CHUNK = 256
+
+Array = jax.Array
+
+
+def _check_inputs(u, delta, A, B, C, D, z, delta_bias, mask, method) -> None:
+  """Raises ValueError with a clear message for bad shapes / dtypes / method."""
+  if method not in METHODS:
+    raise ValueError(f"selective_scan: unknown method {method!r}; choose one of {METHODS}")
+  for name, x in (("u", u), ("delta", delta), ("A", A), ("B", B), ("C", C)):
+    if x is None:
+      raise ValueError(f"selective_scan: {name} is required")
+  if u.ndim != 3:
+    raise ValueError(f"selective_scan: u must be (batch, length, d_inner), got shape {u.shape}")
+  batch, length, d_inner = u.shape
+  if A.ndim != 2 or A.shape[0] != d_inner:
+    raise ValueError(f"selective_scan: A must be (d_inner={d_inner}, d_state), got {A.shape}")
+  d_state = A.shape[1]
+  expect = {"delta": (batch, length, d_inner), "z": (batch, length, d_inner),
+            "B": (batch, length, d_state), "C": (batch, length, d_state),
+            "D": (d_inner,), "delta_bias": (d_inner,), "mask": (batch, length)}
+  given = {"delta": delta, "z": z, "B": B, "C": C, "D": D, "delta_bias": delta_bias, "mask": mask}
+  for name, x in given.items():
+    if x is not None and tuple(x.shape) != expect[name]:
+      raise ValueError(f"selective_scan: {name} must have shape {expect[name]} "
+                       f"(from u {u.shape} and A {A.shape}), got {tuple(x.shape)}")
+  floats = {"u": u, "delta": delta, "A": A, "B": B, "C": C, "D": D, "z": z,
+            "delta_bias": delta_bias}
+  for name, x in floats.items():
+    if x is not None and not jnp.issubdtype(x.dtype, jnp.floating):
+      raise ValueError(f"selective_scan: {name} must be a real floating dtype, got {x.dtype}")
+  for name in ("delta", "B", "C", "z"):
+    x = floats[name]
+    if x is not None and x.dtype != u.dtype:
+      raise ValueError(f"selective_scan: {name} dtype {x.dtype} does not match u dtype {u.dtype}")
+  if mask is not None and mask.dtype != jnp.bool_:
+    raise ValueError(f"selective_scan: mask must be bool, got {mask.dtype}")
+
+
+def _compute_dtype(*xs) -> jnp.dtype:
+  dts = [x.dtype for x in xs if x is not None]
+  return jnp.promote_types(jnp.result_type(*dts), jnp.float32)
+
+
+def _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt):
+  dt = delta.astype(cdt)
+  if delta_bias is not None:
+    dt = dt + delta_bias.astype(cdt)
+  if delta_softplus:
+    dt = jax.nn.softplus(dt)
+  if mask is not None:
+    dt = jnp.where(mask[..., None], dt, jnp.zeros((), cdt))
+  return dt
+
+
+def _pad_time(x: Array, multiple: int) -> Array:
+  """Zero-pads axis 1 (time) of (batch, L, ...) to a multiple of `multiple`."""
+  pad = (-x.shape[1]) % multiple
+  if pad == 0:
+    return x
+  widths = [(0, 0)] * x.ndim
+  widths[1] = (0, pad)
+  return jnp.pad(x, widths)
+
+
+def _to_chunks(x: Array, chunk: int) -> Array:
+  """(batch, L, X) with L = n*chunk -> (n, chunk, batch, X)."""
+  b, length, f = x.shape
+  return x.reshape(b, length // chunk, chunk, f).transpose(1, 2, 0, 3)
+
+
+def _from_chunks(y: Array, length: int) -> Array:
+  """(n, chunk, batch, X) -> (batch, length, X)."""
+  n, chunk, b, f = y.shape
+  return y.transpose(2, 0, 1, 3).reshape(b, n * chunk, f)[:, :length]
+
+
+def _scan_sequential(u, dt, A, B, C, reverse):
+  """Reference recurrence. u, dt (b, L, d); B, C (b, L, n); A (d, n) -> (b, L, d)."""
+  b, _, d = u.shape
+  n = A.shape[1]
+
+  def step(h, inputs):
+    u_t, dt_t, b_t, c_t = inputs
+    decay = jnp.exp(dt_t[:, :, None] * A[None])
+    h = decay * h + (dt_t * u_t)[:, :, None] * b_t[:, None, :]
+    return h, jnp.sum(h * c_t[:, None, :], axis=-1)
+
+  xs = tuple(jnp.swapaxes(x, 0, 1) for x in (u, dt, B, C))
+  h0 = jnp.zeros((b, d, n), u.dtype)
+  _, ys = jax.lax.scan(step, h0, xs, reverse=reverse)
+  return jnp.swapaxes(ys, 0, 1)
+
+
+def _scan_fused(u, dt, A, B, C, reverse, chunk=_FUSED_CHUNK):
+  """CPU-tuned recurrence: state (b, n, d), remat per chunk. Same shapes as `_scan_sequential`."""
+  b, length, d = u.shape
+  n = A.shape[1]
+  chunk = min(chunk, length)
+  a_t = A.T  # (n, d)
+
+  def step(h, inputs):
+    u_t, dt_t, b_t, c_t = inputs  # (b, d), (b, d), (b, n), (b, n)
+    h = jnp.exp(dt_t[:, None, :] * a_t) * h + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
+    return h, jnp.einsum("bnd,bn->bd", h, c_t)
+
+  @jax.checkpoint
+  def chunk_fn(h, inputs):
+    return jax.lax.scan(step, h, inputs, reverse=reverse)
+
+  xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C))
+  h0 = jnp.zeros((b, n, d), u.dtype)
+  _, ys = jax.lax.scan(chunk_fn, h0, xs, reverse=reverse)
+  return _from_chunks(ys, length)
+
+
+def _combine(left, right):
+  """Associative combine of (decay, input) pairs: apply `left` first, then `right`."""
+  a_l, b_l = left
+  a_r, b_r = right
+  return a_l * a_r, a_r * b_l + b_r
+
+
+def _scan_associative(u, dt, A, B, C, reverse, chunk=_ASSOC_CHUNK):
+  """Chunked associative recurrence. Same shapes as `_scan_sequential`."""
+  b, length, d = u.shape
+  n = A.shape[1]
+  chunk = min(chunk, length)
+  a_t = A.T  # (n, d)
+
+  @jax.checkpoint
+  def chunk_fn(h, inputs):
+    u_c, dt_c, b_c, c_c = inputs  # (T, b, d), (T, b, d), (T, b, n), (T, b, n)
+    decay = jnp.exp(dt_c[:, :, None, :] * a_t)                      # (T, b, n, d)
+    drive = (dt_c * u_c)[:, :, None, :] * b_c[..., None]             # (T, b, n, d)
+    cum_a, cum_b = jax.lax.associative_scan(_combine, (decay, drive), reverse=reverse, axis=0)
+    hs = cum_a * h[None] + cum_b                                       # (T, b, n, d)
+    h_next = hs[0] if reverse else hs[-1]
+    return h_next, jnp.einsum("tbnd,tbn->tbd", hs, c_c)
+
+  xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C))
+  h0 = jnp.zeros((b, n, d), u.dtype)
+  _, ys = jax.lax.scan(chunk_fn, h0, xs, reverse=reverse)
+  return _from_chunks(ys, length)
+
+
+def default_method(backend: Optional[str] = None) -> str:
+  """The method "auto" resolves to on `backend` (default: jax's default backend)."""
+  backend = backend or jax.default_backend()
+  return "fused" if backend == "cpu" else "associative"
+
+
+def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
+                   D: Optional[Array] = None, z: Optional[Array] = None,
+                   delta_bias: Optional[Array] = None, delta_softplus: bool = False, *,
+                   mask: Optional[Array] = None, reverse: bool = False,
+                   method: str = "auto") -> Array:
+  """Selective scan. See the module docstring for the math, shapes and methods.
+
+  Args:
+    u: (batch, L, d_inner) input.
+    delta: (batch, L, d_inner) step sizes (before bias / softplus).
+    A: (d_inner, d_state) state matrix (negative reals for a stable scan).
+    B: (batch, L, d_state) input projection.
+    C: (batch, L, d_state) readout.
+    D: optional (d_inner,) skip weight.
+    z: optional (batch, L, d_inner) gate; the output is multiplied by silu(z).
+    delta_bias: optional (d_inner,) added to delta.
+    delta_softplus: apply softplus to delta (+ bias).
+    mask: optional (batch, L) bool; False positions are inert and output 0.
+    reverse: scan from the last position to the first.
+    method: "auto" | "sequential" | "associative" | "fused".
+
+  Returns:
+    y: (batch, L, d_inner) in u's dtype.
+  """
+  _check_inputs(u, delta, A, B, C, D, z, delta_bias, mask, method)
+  if method == "auto":
+    method = default_method()
+  cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
+  dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
+  uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)
+  if method == "sequential":
+    y = _scan_sequential(uc, dt, a, bc, cc, reverse)
+  elif method == "associative":
+    y = _scan_associative(uc, dt, a, bc, cc, reverse)
+  else:
+    y = _scan_fused(uc, dt, a, bc, cc, reverse)
+  if D is not None:
+    y = y + uc * D.astype(cdt)
+  if z is not None:
+    y = y * jax.nn.silu(z.astype(cdt))
+  if mask is not None:
+    y = jnp.where(mask[..., None], y, jnp.zeros((), cdt))
+  return y.astype(u.dtype)

@@ -1,0 +1,458 @@
+"""KD baselines (distill/baselines.py) against naive numpy loops on small hand-made inputs."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import traverse_util
+from scipy import ndimage
+
+from mambakd_jax.distill import baselines as bl
+from mambakd_jax.models.outputs import DetectorOutput, HeadOutput
+from mambakd_jax.ops.voxels import SparseVoxels
+
+PC = (-4.0, -4.0, -1.0, 4.0, 4.0, 1.0)     # 8 m x 8 m; an 8 x 8 map has 1 m cells
+B, H, W, K, Q = 2, 8, 8, 3, 6
+
+
+def _gt():
+  boxes = np.zeros((B, 4, 9), np.float32)
+  boxes[0, 0] = [0.3, 0.2, 0, 2.0, 1.0, 1.5, 0.4, 0, 0]
+  boxes[0, 1] = [-2.6, 1.7, 0, 1.0, 0.8, 1.7, -1.0, 0, 0]
+  boxes[1, 0] = [2.2, -2.9, 0, 4.0, 2.0, 1.5, 1.2, 0, 0]
+  boxes[1, 2] = [9.0, 9.0, 0, 1.0, 1.0, 1.0, 0.0, 0, 0]       # off the map
+  mask = np.array([[True, True, False, False], [True, False, True, False]])
+  labels = np.where(mask, 0, -1).astype(np.int32)
+  return {"gt_boxes": boxes, "gt_mask": mask, "gt_labels": labels}
+
+
+def _voxels(rng, n, c, drop=()):
+  coords = np.zeros((n, 4), np.int32)
+  uniq = rng.choice(2 * 2 * 4 * 4, size=n - 3, replace=False)
+  coords[: n - 3, 0], rem = np.divmod(uniq, 32)
+  coords[: n - 3, 1], rem = np.divmod(rem, 16)
+  coords[: n - 3, 2], coords[: n - 3, 3] = np.divmod(rem, 4)
+  mask = np.arange(n) < n - 3
+  mask[list(drop)] = False
+  feats = rng.normal(size=(n, c)).astype(np.float32) * mask[:, None]
+  return SparseVoxels(jnp.asarray(feats), jnp.asarray(coords), jnp.asarray(mask), (2, 4, 4), 2)
+
+
+def _output(seed, c_bev, c_vox, perm=None, drop=()):
+  rng = np.random.default_rng(seed)
+  vox = _voxels(np.random.default_rng(7), 24, 1, drop)
+  feats = rng.normal(size=(24, c_vox)).astype(np.float32)
+  if perm is not None:
+    vox = vox.replace(coords=vox.coords[perm], mask=vox.mask[perm])
+  vox = vox.replace(features=jnp.asarray(feats) * vox.mask[:, None])
+  qi = np.stack([rng.choice(H * W, Q, replace=False) for _ in range(B)]).astype(np.int32)
+  head = HeadOutput(
+      heatmap=jnp.asarray(rng.normal(size=(B, H, W, K)), jnp.float32),
+      query_logits=jnp.asarray(rng.normal(size=(B, Q, K)), jnp.float32),
+      query_boxes=jnp.asarray(rng.normal(size=(B, Q, 10)), jnp.float32),
+      query_iou=jnp.zeros((B, Q)), query_index=jnp.asarray(qi),
+      query_label=jnp.zeros((B, Q), jnp.int32), query_score=jnp.zeros((B, Q)))
+  bev = jnp.asarray(rng.normal(size=(B, H, W, c_bev)), jnp.float32)
+  return DetectorOutput(head=head, voxels=vox, block_voxels=(vox,), bev=bev)
+
+
+# ------------------------------------------------------------------ naive references
+
+
+def _np_radius(h, w, o):
+  r = []
+  for a, b, c in ((1, h + w, w * h * (1 - o) / (1 + o)), (4, 2 * (h + w), (1 - o) * w * h),
+                  (4 * o, -2 * o * (h + w), (o - 1) * w * h)):
+    r.append((b + math.sqrt(b * b - 4 * a * c)) / 2)
+  return min(r)
+
+
+def _np_gaussian(boxes, mask, h, w, pc, overlap=0.1, min_radius=2):
+  cx_size, cy_size = (pc[3] - pc[0]) / w, (pc[4] - pc[1]) / h
+  out = np.zeros((boxes.shape[0], h, w))
+  for b in range(boxes.shape[0]):
+    for m in range(boxes.shape[1]):
+      if not mask[b, m]:
+        continue
+      x, y = boxes[b, m, 0], boxes[b, m, 1]
+      ix, iy = int(math.floor((x - pc[0]) / cx_size)), int(math.floor((y - pc[1]) / cy_size))
+      if not (0 <= ix < w and 0 <= iy < h):
+        continue
+      r = max(min_radius, int(_np_radius(boxes[b, m, 3] / cx_size, boxes[b, m, 4] / cy_size, overlap)))
+      sigma = (2 * r + 1) / 6
+      for yy in range(h):
+        for xx in range(w):
+          if abs(xx - ix) <= r and abs(yy - iy) <= r:
+            g = math.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / (2 * sigma ** 2))
+            out[b, yy, xx] = max(out[b, yy, xx], g)
+  return out
+
+
+def _np_conv3(x, kern, bias):
+  """SAME 3x3 cross-correlation of (B, H, W, C) by (3, 3, C, O)."""
+  pad = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+  out = np.zeros(x.shape[:3] + (kern.shape[-1],))
+  for i in range(3):
+    for j in range(3):
+      out += pad[:, i:i + x.shape[1], j:j + x.shape[2]] @ kern[i, j]
+  return out + bias
+
+
+def _np_roi(feat, box, g, pc):
+  """Rotated RoI grid by explicit loops; sampling by scipy (bilinear, zero outside)."""
+  h, w, c = feat.shape
+  cs_x, cs_y = (pc[3] - pc[0]) / w, (pc[4] - pc[1]) / h
+  out = np.zeros((g, g, c))
+  for i in range(g):
+    for j in range(g):
+      u = ((j + 0.5) / g - 0.5) * box[3]
+      v = ((i + 0.5) / g - 0.5) * box[4]
+      wx = box[0] + u * math.cos(box[6]) - v * math.sin(box[6])
+      wy = box[1] + u * math.sin(box[6]) + v * math.cos(box[6])
+      px, py = (wx - pc[0]) / cs_x - 0.5, (wy - pc[1]) / cs_y - 0.5
+      for ch in range(c):
+        out[i, j, ch] = ndimage.map_coordinates(feat[..., ch].astype(np.float64), [[py], [px]],
+                                                order=1, mode="grid-constant", cval=0.0)[0]
+  return out
+
+
+def _np_match_queries(query_index, boxes, mask, h, w, pc, radius):
+  q = np.zeros(mask.shape, int)
+  ok = np.zeros(mask.shape, bool)
+  for b in range(mask.shape[0]):
+    for m in range(mask.shape[1]):
+      ix = math.floor((boxes[b, m, 0] - pc[0]) / ((pc[3] - pc[0]) / w))
+      iy = math.floor((boxes[b, m, 1] - pc[1]) / ((pc[4] - pc[1]) / h))
+      if not (mask[b, m] and 0 <= ix < w and 0 <= iy < h):
+        continue
+      d = [(qq % w - ix) ** 2 + (qq // w - iy) ** 2 for qq in query_index[b]]
+      q[b, m] = int(np.argmin(d))
+      ok[b, m] = d[q[b, m]] <= radius ** 2
+  return q, ok
+
+
+def _np_abs_codes(head, q, w):
+  del w
+  return np.asarray(head.query_boxes)[np.arange(q.shape[0])[:, None], q]
+
+
+def _sig(x):
+  return 1 / (1 + np.exp(-x))
+
+
+def _np_layernorm(x, p):
+  mu = x.mean(-1, keepdims=True)
+  var = ((x - mu) ** 2).mean(-1, keepdims=True)
+  return (x - mu) / np.sqrt(var + 1e-6) * p["scale"] + p["bias"]
+
+
+def _np_dense(x, p):
+  return x @ np.asarray(p["kernel"]) + np.asarray(p["bias"])
+
+
+# ------------------------------------------------------------------ helpers
+
+
+def test_gaussian_map_matches_naive():
+  g = _gt()
+  got = bl.gt_gaussian_map(jnp.asarray(g["gt_boxes"]), jnp.asarray(g["gt_mask"]), H, W, PC, 0.1, 2)
+  np.testing.assert_allclose(np.asarray(got), _np_gaussian(g["gt_boxes"], g["gt_mask"], H, W, PC),
+                             atol=1e-6)
+  got16 = bl.gt_gaussian_map(jnp.asarray(g["gt_boxes"]), jnp.asarray(g["gt_mask"]), 16, 16, PC, 0.1, 1)
+  np.testing.assert_allclose(np.asarray(got16),
+                             _np_gaussian(g["gt_boxes"], g["gt_mask"], 16, 16, PC, 0.1, 1), atol=1e-6)
+
+
+def test_bilinear_sample_matches_scipy():
+  rng = np.random.default_rng(0)
+  f = rng.normal(size=(5, 7, 2)).astype(np.float32)
+  px = rng.uniform(-1.5, 7.5, size=40).astype(np.float32)
+  py = rng.uniform(-1.5, 5.5, size=40).astype(np.float32)
+  got = np.asarray(bl.bilinear_sample(jnp.asarray(f), jnp.asarray(px), jnp.asarray(py)))
+  for c in range(2):
+    ref = ndimage.map_coordinates(f[..., c].astype(np.float64), [py, px], order=1,
+                                  mode="grid-constant", cval=0.0)
+    np.testing.assert_allclose(got[:, c], ref, atol=1e-5)
+
+
+def test_match_voxels_against_dict():
+  rng = np.random.default_rng(3)
+  t = _voxels(rng, 24, 2)
+  perm = rng.permutation(24)
+  s = t.replace(coords=t.coords[perm], mask=t.mask[perm].at[0].set(False))
+  row, found = bl.match_voxels(t, s)
+  lut = {tuple(np.asarray(s.coords[i])): i for i in range(24) if bool(s.mask[i])}
+  for i in range(24):
+    key = tuple(np.asarray(t.coords[i]))
+    expect = bool(t.mask[i]) and key in lut
+    assert bool(found[i]) == expect
+    if expect:
+      assert int(row[i]) == lut[key]
+  with pytest.raises(ValueError, match="spatial_shape"):
+    bl.match_voxels(t, s.replace(spatial_shape=(2, 4, 8)))
+
+
+def test_merge_teacher_labels_naive():
+  g = _gt()
+  rng = np.random.default_rng(1)
+  tb = rng.normal(size=(B, 5, 9)).astype(np.float32)
+  ts = rng.uniform(size=(B, 5)).astype(np.float32)
+  tl = rng.integers(0, 2, size=(B, 5)).astype(np.int32)
+  tm = np.ones((B, 5), bool)
+  tm[1, 0] = False
+  thr = [0.5, 0.3]
+  boxes, labels, mask = bl.merge_teacher_labels(*(jnp.asarray(v) for v in (
+      g["gt_boxes"], g["gt_labels"], g["gt_mask"], tb, ts, tl, tm)), thr)
+  for b in range(B):
+    cand = sorted([j for j in range(5) if tm[b, j] and ts[b, j] > thr[tl[b, j]]], key=lambda j: -ts[b, j])
+    free = [m for m in range(4) if not g["gt_mask"][b, m]]
+    exp_boxes, exp_labels, exp_mask = g["gt_boxes"][b].copy(), g["gt_labels"][b].copy(), g["gt_mask"][b].copy()
+    for slot, j in zip(free, cand):
+      exp_boxes[slot], exp_labels[slot], exp_mask[slot] = tb[b, j], tl[b, j], True
+    np.testing.assert_allclose(np.asarray(boxes[b]), exp_boxes, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(labels[b]), exp_labels)
+    np.testing.assert_array_equal(np.asarray(mask[b]), exp_mask)
+
+
+def test_teacher_guided_init_narrowing():
+  rng = np.random.default_rng(2)
+  t = {"enc": {"kernel": rng.normal(size=(6, 8)), "bias": rng.normal(size=(8,))},
+       "head": {"kernel": rng.normal(size=(3, 3, 12, 5))}, "only_teacher": {"w": np.ones(3)}}
+  s = {"enc": {"kernel": np.zeros((4, 3)), "bias": np.zeros((3,))},
+       "head": {"kernel": np.zeros((3, 3, 6, 5))}, "only_student": {"w": np.zeros(2)}}
+  segs = [((4, 4, 4), (2, 2, 2))]         # head input = concat of three 4-ch maps (student 2-ch)
+  new, counts = bl.teacher_guided_init(t, s, segs)
+  np.testing.assert_allclose(new["enc"]["kernel"], t["enc"]["kernel"][:4, :3])
+  np.testing.assert_allclose(new["enc"]["bias"], t["enc"]["bias"][:3])
+  keep = [0, 1, 4, 5, 8, 9]
+  np.testing.assert_allclose(new["head"]["kernel"], t["head"]["kernel"][:, :, keep, :])
+  np.testing.assert_allclose(new["only_student"]["w"], np.zeros(2))
+  assert counts == {"narrowed": 3, "copied": 0, "kept": 1}
+  with pytest.raises(ValueError, match="wider"):
+    bl.narrow_array(np.ones((2, 3)), (3, 3))
+
+
+# ------------------------------------------------------------------ losses
+
+
+def _run(module, s_out, t_out, batch, seed=0):
+  variables = module.init(jax.random.PRNGKey(seed), s_out, t_out, batch)
+  loss, metrics = module.apply(variables, s_out, t_out, batch)
+  return variables, float(loss), metrics
+
+
+def test_fitnet_naive():
+  s_out, t_out, g = _output(0, 3, 2), _output(1, 5, 2), _gt()
+  v, loss, _ = _run(bl.FitNetKD(PC, weight=0.5), s_out, t_out, g)
+  p = v["params"]["regressor"]
+  fs = _np_conv3(np.asarray(s_out.bev), np.asarray(p["kernel"]), np.asarray(p["bias"]))
+  ref = 0.5 * np.mean((fs - np.asarray(t_out.bev)) ** 2)
+  np.testing.assert_allclose(loss, ref, rtol=1e-4)
+
+
+def test_mimic_naive():
+  s_out, t_out, g = _output(0, 3, 2), _output(1, 4, 2), _gt()
+  v, loss, _ = _run(bl.MimicKD(PC, weight=1.0, grid_size=3), s_out, t_out, g)
+  p = v["params"]["transform"]
+  fs = np.asarray(s_out.bev) @ np.asarray(p["kernel"])[0, 0] + np.asarray(p["bias"])
+  ft = np.asarray(t_out.bev)
+  tot, n = 0.0, 0
+  for b in range(B):
+    for m in range(4):
+      if g["gt_mask"][b, m]:
+        d = _np_roi(fs[b], g["gt_boxes"][b, m], 3, PC) - _np_roi(ft[b], g["gt_boxes"][b, m], 3, PC)
+        tot += np.sum(d ** 2)
+        n += 1
+  np.testing.assert_allclose(loss, tot / (n * 9 * 4), rtol=1e-4)
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_fg_naive(soft):
+  s_out, t_out, g = _output(0, 3, 2), _output(1, 4, 2), _gt()
+  v, loss, _ = _run(bl.FGKD(PC, weight=2.0, soft=soft), s_out, t_out, g)
+  p = v["params"]["adapter"]
+  assert np.std(np.asarray(p["kernel"])) < 1e-3          # FG's std 1e-4 init
+  fs = np.maximum(_np_conv3(np.asarray(s_out.bev), np.asarray(p["kernel"]), np.asarray(p["bias"])), 0)
+  hm = _np_gaussian(g["gt_boxes"], g["gt_mask"], H, W, PC)
+  mask = hm if soft else (hm > 0).astype(float)
+  d = np.sum((fs - np.asarray(t_out.bev)) ** 2, -1)
+  ref = 2.0 * np.sum(mask * d) / (2 * np.sum(mask))
+  np.testing.assert_allclose(loss, ref, rtol=1e-4)
+
+
+def test_sparsekd_naive():
+  s_out, t_out, g = _output(0, 3, 2), _output(1, 4, 2), _gt()
+  mod = bl.SparseKDLoss(PC, hm_weight=3.0, reg_weight=0.7, match_radius=3.0)
+  _, loss, metrics = _run(mod, s_out, t_out, g)
+  ps = np.clip(_sig(np.asarray(s_out.head.heatmap, np.float64)), 1e-4, 1 - 1e-4)
+  pt = np.clip(_sig(np.asarray(t_out.head.heatmap, np.float64)), 1e-4, 1 - 1e-4)
+  hm = _np_gaussian(g["gt_boxes"], g["gt_mask"], H, W, PC)
+  num = den = 0.0
+  for b in range(B):
+    for y in range(H):
+      for x in range(W):
+        wgt = pt[b, y, x].max() * hm[b, y, x]
+        num += wgt * np.sum((ps[b, y, x] - pt[b, y, x]) ** 2)
+        den += wgt
+  hm_ref = num / (den + 1e-6)
+  qs, vs = _np_match_queries(np.asarray(s_out.head.query_index), g["gt_boxes"], g["gt_mask"], H, W, PC, 3.0)
+  qt, vt = _np_match_queries(np.asarray(t_out.head.query_index), g["gt_boxes"], g["gt_mask"], H, W, PC, 3.0)
+  cs, ct = _np_abs_codes(s_out.head, qs, W), _np_abs_codes(t_out.head, qt, W)
+  ok = vs & vt
+  assert ok.sum() >= 1
+  reg_ref = np.sum(np.abs(cs - ct)[ok]) / (ok.sum() + 1e-4)
+  np.testing.assert_allclose(float(metrics["kd_sparsekd_hm"]), hm_ref, rtol=1e-4)
+  np.testing.assert_allclose(float(metrics["kd_sparsekd_reg"]), reg_ref, rtol=1e-4)
+  np.testing.assert_allclose(loss, 3.0 * hm_ref + 0.7 * reg_ref, rtol=1e-4)
+
+
+def test_pointdistiller_naive():
+  perm = np.random.default_rng(5).permutation(24)
+  t_out = _output(1, 4, 5)
+  s_out = _output(0, 3, 3, perm=perm, drop=(int(perm[2]),))
+  n_sel, k, tau = 6, 4, 0.5
+  mod = bl.PointDistillerKD(weight=1.0, num_voxels=n_sel, k=k, temperature=tau, dim=4)
+  v, loss, _ = _run(mod, s_out, t_out, {})
+  tv, sv = t_out.voxels, s_out.voxels
+  lut = {tuple(np.asarray(sv.coords[i])): i for i in range(24) if bool(sv.mask[i])}
+  ft, fs_all = np.asarray(tv.features, np.float64), np.asarray(sv.features, np.float64)
+  rows = [i for i in range(24) if bool(tv.mask[i]) and tuple(np.asarray(tv.coords[i])) in lut]
+  imp = {i: ft[i].max() for i in rows}
+  sel = sorted(rows, key=lambda i: -imp[i])[:n_sel]
+  w = np.exp(np.array([imp[i] for i in sel]) / tau)
+  w = w / w.sum() * len(sel)
+  pt, ps = v["params"]["teacher_graph"], v["params"]["student_graph"]
+
+  def adapter(x, p):
+    return np.maximum(_np_layernorm(_np_dense(x, p["Dense_0"]), p["LayerNorm_0"]), 0)
+
+  tot = 0.0
+  for n, i in enumerate(sel):
+    nbr = sorted(rows, key=lambda j: np.sum((ft[i] - ft[j]) ** 2))[:k]
+    fs_i = fs_all[lut[tuple(np.asarray(tv.coords[i]))]]
+    for j in nbr:
+      fs_j = fs_all[lut[tuple(np.asarray(tv.coords[j]))]]
+      gt = adapter(np.concatenate([ft[j], ft[i]]), pt)
+      gs = adapter(np.concatenate([fs_j, fs_i]), ps)
+      tot += w[n] * np.sum((gt - gs) ** 2)
+  ref = 2 * tot / (len(sel) * k * 4)
+  np.testing.assert_allclose(loss, ref, rtol=1e-4)
+
+
+def test_itkd_naive():
+  s_out, t_out, g = _output(0, 3, 2), _output(1, 24, 2), _gt()
+  mod = bl.ITKD(PC, lam=0.5, match_radius=3.0)
+  v, loss, metrics = _run(mod, s_out, t_out, g)
+  p = v["params"]
+  ft, fs = np.asarray(t_out.bev, np.float64), np.asarray(s_out.bev, np.float64)
+
+  def mlp(x, names):
+    for i, nm in enumerate(names):
+      x = _np_dense(x, p[nm])
+      x = np.maximum(x, 0) if i < len(names) - 1 else x
+    return x
+
+  z_t = mlp(ft, ["enc0", "enc1", "enc2"])
+  z_s = mlp(_np_dense(fs, p["lift"]), ["enc0", "enc1", "enc2"])
+  d_t = mlp(z_t, ["dec0", "dec1", "dec2"])
+  s_o = _np_dense(mlp(z_s, ["dec0", "dec1", "dec2"]), p["lift"])
+  cells = []
+  for b in range(B):
+    for m in range(4):
+      ix = math.floor(g["gt_boxes"][b, m, 0] + 4)
+      iy = math.floor(g["gt_boxes"][b, m, 1] + 4)
+      if g["gt_mask"][b, m] and 0 <= ix < W and 0 <= iy < H:
+        cells.append((b, m, iy, ix))
+
+  def cmse(a, c):
+    return np.mean([np.mean((a[b, y, x] - c[b, y, x]) ** 2) for b, _, y, x in cells])
+
+  ae = (np.mean(np.abs(s_o - ft)) + cmse(s_o, ft) + np.mean(np.abs(d_t - fs)) + cmse(d_t, fs)
+        + np.mean(np.abs(z_s - z_t)))
+  np.testing.assert_allclose(float(metrics["kd_itkd_ae"]), ae, rtol=1e-4)
+
+  qs, vs = _np_match_queries(np.asarray(s_out.head.query_index), g["gt_boxes"], g["gt_mask"], H, W, PC, 3.0)
+  qt, vt = _np_match_queries(np.asarray(t_out.head.query_index), g["gt_boxes"], g["gt_mask"], H, W, PC, 3.0)
+  cs, ct = _np_abs_codes(s_out.head, qs, W), _np_abs_codes(t_out.head, qt, W)
+  groups = [K, 2, 1, 3, 2, 2]
+
+  def attn(x):                       # x (M, D), zero rows for invalid objects
+    gram = x.T @ x / math.sqrt(x.shape[0])
+    a = np.exp(gram - gram.max(0, keepdims=True))
+    a = a / a.sum(0, keepdims=True)
+    return x @ a
+
+  def feats(out, codes, valid_b, b):
+    x = np.zeros((4, K + 10))
+    for (bb, m, y, xx) in cells:
+      if bb == b and valid_b[m]:
+        x[m] = np.concatenate([_sig(np.asarray(out.head.heatmap[b, y, xx], np.float64)), codes[b, m]])
+    parts, st = [attn(x)], 0
+    for gsz in groups:
+      parts.append(attn(x[:, st:st + gsz]))
+      st += gsz
+    return _np_dense(np.concatenate(parts, -1), p["relation_fuse"])
+
+  tot, nobj = 0.0, 0
+  for b in range(B):
+    valid_b = vs[b] & vt[b]
+    o_s, o_t = feats(s_out, cs, valid_b, b), feats(t_out, ct, valid_b, b)
+    for (bb, m, _, _) in cells:
+      if bb == b and valid_b[m]:
+        tot += np.sum(np.abs(o_s[m] - o_t[m]))
+        nobj += 1
+  attn_ref = tot / max(nobj, 1)
+  np.testing.assert_allclose(float(metrics["kd_itkd_attn"]), attn_ref, rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(loss, 0.5 * (ae + attn_ref), rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", sorted(bl.BASELINES))
+def test_registry_gradients_reach_student_only(name, tiny_config):
+  cfg = tiny_config
+  cfg.data.point_cloud_range = list(PC)
+  cfg.distill.baseline.pd_num_voxels = 5
+  cfg.distill.baseline.pd_k = 3
+  perm = np.random.default_rng(5).permutation(24)
+  s_out, t_out, g = _output(0, 3, 3, perm=perm), _output(1, 6, 5), _gt()
+  kd = bl.make_baseline(cfg, name)
+  assert kd.det_loss_weight == (0.5 if name == "itkd" else 1.0)
+  variables = kd.init(jax.random.PRNGKey(0), s_out, t_out, g)
+
+  def f(s, t):
+    return kd.loss(variables, s, t, g)[0]
+
+  loss, (gs, gt) = jax.jit(jax.value_and_grad(f, argnums=(0, 1), allow_int=True))(s_out, t_out)
+  assert np.isfinite(float(loss)) and float(loss) > 0
+  s_norm = sum(float(jnp.sum(jnp.abs(x))) for x in jax.tree_util.tree_leaves(gs)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+  t_norm = sum(float(jnp.sum(jnp.abs(x))) for x in jax.tree_util.tree_leaves(gt)
+               if jnp.issubdtype(x.dtype, jnp.floating))
+  assert s_norm > 0 and t_norm == 0
+  if name != "sparsekd":
+    flat = traverse_util.flatten_dict(variables["params"])
+    assert len(flat) > 0
+
+
+def test_unknown_baseline(tiny_config):
+  with pytest.raises(ValueError, match="unknown KD baseline"):
+    bl.make_baseline(tiny_config, "nope")
+
+
+def test_sparsekd_dense_regression_maps():
+  rng = np.random.default_rng(9)
+  s_out, t_out, g = _output(0, 3, 2), _output(1, 4, 2), _gt()
+  ds = rng.normal(size=(B, H, W, 10)).astype(np.float32)
+  dt = rng.normal(size=(B, H, W, 10)).astype(np.float32)
+  s_out = s_out.replace(head=s_out.head.replace(dense_boxes=jnp.asarray(ds)))
+  t_out = t_out.replace(head=t_out.head.replace(dense_boxes=jnp.asarray(dt)))
+  _, _, metrics = _run(bl.SparseKDLoss(PC), s_out, t_out, g)
+  tot, n = 0.0, 0
+  for b in range(B):
+    for m in range(4):
+      ix, iy = math.floor(g["gt_boxes"][b, m, 0] + 4), math.floor(g["gt_boxes"][b, m, 1] + 4)
+      if g["gt_mask"][b, m] and 0 <= ix < W and 0 <= iy < H:
+        tot += np.sum(np.abs(ds[b, iy, ix] - dt[b, iy, ix]))
+        n += 1
+  np.testing.assert_allclose(float(metrics["kd_sparsekd_reg"]), tot / (n + 1e-4), rtol=1e-5)
