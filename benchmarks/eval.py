@@ -74,7 +74,7 @@ def devkit_eval(gt: np.ndarray, pred: np.ndarray, num_samples: int):
 
   g_eb, p_eb = to_eb(gt), to_eb(pred)
   cfg = config_factory("detection_cvpr_2019")
-  t0 = time.perf_counter()
+  t0, c0 = time.perf_counter(), time.process_time()
   metrics = DetectionMetrics(cfg)
   mdl = {}
   for c in cfg.class_names:
@@ -89,7 +89,7 @@ def devkit_eval(gt: np.ndarray, pred: np.ndarray, num_samples: int):
         tp = calc_tp(mdl[(c, cfg.dist_th_tp)], cfg.min_recall, m)
       metrics.add_label_tp(c, m, tp)
   out = metrics.serialize()
-  return out, time.perf_counter() - t0
+  return out, time.perf_counter() - t0, time.process_time() - c0
 
 
 def max_abs_diff(ours, theirs) -> float:
@@ -114,24 +114,27 @@ def main() -> None:
   p.add_argument("--out", default="/tmp/bench_eval.txt")
   a = p.parse_args()
   gt, pred = make_input(a.samples, a.boxes)
-  ours_t = []
+  ours_t, ours_c = [], []
   for _ in range(a.repeats):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ours = nm.evaluate_boxes(gt, pred, apply_filter=False)
     ours_t.append(time.perf_counter() - t0)
-  theirs, dk_t = devkit_eval(gt, pred, a.samples)
+    ours_c.append(time.process_time() - c0)
+  theirs, dk_t, dk_c = devkit_eval(gt, pred, a.samples)
   diff = max_abs_diff(ours, theirs)
-  ours_best = min(ours_t)
+  ours_best, ours_cpu = min(ours_t), min(ours_c)
   lines = [
       f"nuScenes detection metrics: {a.samples} samples x {a.boxes} GT + {a.boxes} predictions",
       f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
       f"Python {platform.python_version()}, numpy {np.__version__}",
       "",
-      f"| {'implementation':<32} | {'time (s)':>9} | {'speed-up':>8} |",
-      f"|{'-' * 34}|{'-' * 11}|{'-' * 10}|",
-      f"| {'nuscenes-devkit 1.2.0':<32} | {dk_t:9.3f} | {1.0:8.1f} |",
+      f"| {'implementation':<32} | {'wall (s)':>9} | {'CPU (s)':>9} | {'speed-up wall':>13} | "
+      f"{'speed-up CPU':>12} |",
+      f"|{'-' * 34}|{'-' * 11}|{'-' * 11}|{'-' * 15}|{'-' * 14}|",
+      f"| {'nuscenes-devkit 1.2.0':<32} | {dk_t:9.3f} | {dk_c:9.3f} | {1.0:13.1f} | {1.0:12.1f} |",
       f"| {'mambakd_jax (numpy, best of ' + str(a.repeats) + ')':<32} | {ours_best:9.3f} | "
-      f"{dk_t / ours_best:8.1f} |",
+      f"{ours_cpu:9.3f} | {dk_t / ours_best:13.1f} | {dk_c / ours_cpu:12.1f} |",
+      "(CPU = process time; it is the steadier number on a shared machine)",
       "",
       f"mAP  ours {ours['mean_ap']:.6f}  devkit {theirs['mean_ap']:.6f}",
       f"NDS  ours {ours['nd_score']:.6f}  devkit {theirs['nd_score']:.6f}",

@@ -164,5 +164,10 @@ def test_validation_errors():
   bad["results"]["a"][3]["size"] = [1.0, 0.0, 1.0]
   with pytest.raises(ValueError, match="> 0"):
     ex.validate_submission(bad)
+  batch = ex.from_batch(["a", "b"], np.ones((2, 3, 9)), np.full((2, 3), 0.5),
+                        np.zeros((2, 3), int), np.array([[1, 0, 1], [0, 0, 0]], bool))
+  assert len(batch["a"]["boxes"]) == 2 and len(batch["b"]["scores"]) == 0
+  with pytest.raises(ValueError, match="disagree"):
+    ex.from_batch(["a"], np.ones((2, 3, 9)), np.ones((2, 3)), np.ones((2, 3)), np.ones((2, 3)))
   with pytest.raises(ValueError, match="4x4"):
     ex.lidar_boxes_to_global(np.zeros((1, 9)), np.eye(3), np.eye(4))

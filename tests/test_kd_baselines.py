@@ -456,3 +456,78 @@ def test_sparsekd_dense_regression_maps():
         tot += np.sum(np.abs(ds[b, iy, ix] - dt[b, iy, ix]))
         n += 1
   np.testing.assert_allclose(float(metrics["kd_sparsekd_reg"]), tot / (n + 1e-4), rtol=1e-5)
+
+
+class _TinyDet(__import__("flax").linen.Module):
+  """Stand-in detector: learned BEV map -> heatmap / queries; voxel features from the batch."""
+  width: int
+
+  @__import__("flax").linen.compact
+  def __call__(self, batch, train):
+    import flax.linen as nn
+    b = batch["points"].shape[0]
+    base = self.param("bev", nn.initializers.normal(1.0), (H, W, self.width))
+    bev = jnp.broadcast_to(base, (b, H, W, self.width)) * (1 + jnp.mean(batch["points"]))
+    hm = nn.Dense(K)(bev)
+    qi = jnp.tile(jnp.arange(Q, dtype=jnp.int32)[None] * 9, (b, 1))
+    qb = nn.Dense(10)(bev.reshape(b, H * W, -1))[:, :Q * 9:9]
+    head = HeadOutput(heatmap=hm, query_logits=hm.reshape(b, H * W, K)[:, :Q * 9:9], query_boxes=qb,
+                      query_iou=jnp.zeros((b, Q)), query_index=qi,
+                      query_label=jnp.zeros((b, Q), jnp.int32), query_score=jnp.ones((b, Q)))
+    vox = _voxels(np.random.default_rng(7), 24, 1)
+    vox = vox.with_features(nn.Dense(self.width)(jnp.ones((24, 1)) * jnp.arange(24.0)[:, None] / 24))
+    return DetectorOutput(head=head, voxels=vox, block_voxels=(vox,), bev=bev)
+
+
+def _fns(width):
+  import types
+  from mambakd_jax.models.heads.common import Detections
+  mod = _TinyDet(width)
+  apply = lambda v, batch, train, rng: (mod.apply(v, batch, train), v.get("batch_stats", {}))
+  loss = lambda out, batch: (jnp.mean(out.head.heatmap ** 2) + 0.01 * jnp.sum(batch["gt_mask"]), {})
+  decode = lambda out: Detections(boxes=jnp.ones((B, 3, 9)), scores=jnp.full((B, 3), 0.9),
+                                  labels=jnp.zeros((B, 3), jnp.int32), mask=jnp.ones((B, 3), bool))
+  return types.SimpleNamespace(apply=apply, loss=loss, decode=decode), mod
+
+
+@pytest.mark.parametrize("name,label_kd", [("fitnet", None), ("itkd", [0.5, 0.5, 0.5])])
+def test_baseline_distill_step(name, label_kd, tiny_config):
+  import optax
+  from mambakd_jax.train.state import TrainState
+  cfg = tiny_config
+  cfg.data.point_cloud_range = list(PC)
+  batch = dict(_gt(), points=jnp.ones((B, 4, 5)))
+  batch = {k: jnp.asarray(v) for k, v in batch.items()}
+  s_fns, s_mod = _fns(3)
+  t_fns, t_mod = _fns(6)
+  s_vars = s_mod.init(jax.random.PRNGKey(0), batch, False)
+  t_vars = t_mod.init(jax.random.PRNGKey(1), batch, False)
+  kd = bl.make_baseline(cfg, name)
+  kd_vars = bl.init_baseline(kd, s_fns, s_vars, t_fns, t_vars, batch, jax.random.PRNGKey(2))
+  state = TrainState.create({"detector": s_vars["params"], "kd": kd_vars}, optax.adam(1e-2),
+                            jax.random.PRNGKey(3))
+  step = jax.jit(bl.make_baseline_distill_step(s_fns, t_fns, kd, label_kd_thresh=label_kd))
+  new, m = step(state, t_vars, batch)
+  np.testing.assert_allclose(float(m["loss"]), kd.det_loss_weight * float(m["loss_gt"]) + float(m["loss_kd"]),
+                             rtol=1e-5)
+  changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), new.params["kd"], state.params["kd"])
+  assert any(jax.tree.leaves(changed))
+  if label_kd is not None:
+    assert int(m["kd_label_boxes"]) == 2 + 2      # 3 confident teacher boxes fill the 2 free slots per sample
+
+
+def test_sparsekd_init_uses_segments(tiny_config):
+  from mambakd_jax.config import make_config
+  t_cfg = make_config("tiny")
+  s_cfg = make_config("tiny", width_bb=0.5)
+  ts = sum(t_cfg.model.bev.num_upsample_filters)
+  ss = sum(s_cfg.model.bev.num_upsample_filters)
+  rng = np.random.default_rng(0)
+  tv = {"params": {"head": {"kernel": rng.normal(size=(ts, 4))}}, "batch_stats": {}}
+  sv = {"params": {"head": {"kernel": np.zeros((ss, 4))}}, "batch_stats": {}}
+  out, counts = bl.sparsekd_init(tv, sv, t_cfg.model, s_cfg.model)
+  seg_t = t_cfg.model.bev.num_upsample_filters
+  seg_s = s_cfg.model.bev.num_upsample_filters
+  idx = np.concatenate([sum(seg_t[:i]) + np.arange(n) for i, n in enumerate(seg_s)])
+  np.testing.assert_allclose(out["params"]["head"]["kernel"], tv["params"]["head"]["kernel"][idx])
+  assert counts["narrowed"] == 1

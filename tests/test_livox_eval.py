@@ -86,6 +86,19 @@ def test_perfect_and_padded():
     livox.evaluate_livox(gb[:1], gl[:1], pb, ps, pl, CLASSES)
 
 
+def test_records_interface():
+  rng = np.random.default_rng(9)
+  gb, gl, pb, ps, pl = _scene(rng, 3)
+  recs = [{"gt_boxes": np.c_[b, np.zeros((len(b), 2))],
+           "gt_names": [CLASSES[i] for i in l] + []} for b, l in zip(gb, gl)]
+  recs[0]["gt_boxes"] = np.r_[recs[0]["gt_boxes"], np.ones((1, 9))]
+  recs[0]["gt_names"] = recs[0]["gt_names"] + ["Tree"]  # ignored class
+  preds = [{"boxes": b, "scores": s, "labels": l} for b, s, l in zip(pb, ps, pl)]
+  a = livox.evaluate_livox_records(recs, preds, CLASSES)
+  b = livox.evaluate_livox(gb, gl, pb, ps, pl, CLASSES)
+  assert a["ap"] == b["ap"] and a["num_gt"] == b["num_gt"]
+
+
 def test_table_format():
   rows = {"CenterPoint": {"latency_ms": 142, "ap": {"Car": .9255, "Pedestrian": .366,
                                                    "Motorcyclist": .3214}, "mAP": .5376},

@@ -75,7 +75,28 @@ def np_block(params, x, n_state=D_STATE):
 
 def _init(block, g=2, length=6, seed=0):
   x = jax.random.normal(jax.random.PRNGKey(seed), (g, length, block.d_model))
-  return block.init(jax.random.PRNGKey(seed + 1), x, jnp.ones((g, length), bool))
+  return jax.jit(block.init)(jax.random.PRNGKey(seed + 1), x, jnp.ones((g, length), bool))
+
+
+_JITTED = {}
+
+
+def _apply(block, params, x, mask=None, deterministic=True, rngs=None):
+  """block.apply under one cached jit per (block, deterministic)."""
+  key = (block, deterministic)
+  if key not in _JITTED:
+    _JITTED[key] = jax.jit(lambda p, x, m, r: block.apply(p, x, m, deterministic=deterministic,
+                                                          rngs=r))
+  return np.asarray(_JITTED[key](params, x, mask, rngs))
+
+
+BLOCK = MambaBlock(D_MODEL, d_state=D_STATE)
+
+
+@pytest.fixture(scope="module")
+def params():
+  """Randomised parameters of BLOCK (so the two directions really differ)."""
+  return _randomize(_init(BLOCK), 3)
 
 
 def _randomize(params, seed):
@@ -105,7 +126,7 @@ def test_lion_param_count_d128():
 
 def test_initialisation_follows_mamba_ssm():
   block = MambaBlock(32, d_state=16)
-  p = _init(block)["params"]
+  p = _init(block, g=1, length=2)["params"]
   expect_a = np.log(np.tile(np.arange(1, 17, dtype=np.float64), (64, 1)))
   for name in ("A_log", "A_b_log"):
     np.testing.assert_allclose(np.asarray(p[name]), expect_a, rtol=1e-6)
@@ -120,7 +141,7 @@ def test_initialisation_follows_mamba_ssm():
   assert np.abs(np.asarray(p["in_proj"]["kernel"])).max() <= 32 ** -0.5
   assert np.abs(np.asarray(p["out_proj"]["kernel"])).max() <= 64 ** -0.5
   lion = MambaBlock(32, d_state=16, lion_dt_proj_b_init=True)
-  pl = _init(lion)["params"]
+  pl = _init(lion, g=1, length=2)["params"]
   assert np.abs(np.asarray(pl["dt_proj_b"]["bias"])).max() <= rank ** -0.5
   assert _softplus(np.asarray(pl["dt_proj_b"]["bias"])).min() > 0.3  # torch default, not dt init
 
@@ -154,28 +175,26 @@ def _embed_with_padding(rng, seqs, total):
 
 
 @pytest.mark.parametrize("scan_method", ["auto", "associative"])
-def test_block_matches_numpy_reference_with_padding_anywhere(scan_method):
+def test_block_matches_numpy_reference_with_padding_anywhere(scan_method, params):
   rng = np.random.default_rng(1)
   block = MambaBlock(D_MODEL, d_state=D_STATE, scan_method=scan_method)
-  params = _randomize(_init(block), 3)
   seqs = [rng.standard_normal((n, D_MODEL)).astype(np.float32) for n in (7, 4)]
   x, mask, slots = _embed_with_padding(rng, seqs, 11)
-  y = np.asarray(jax.jit(block.apply)(params, x, mask))
+  y = _apply(block, params, x, mask)
   for g, s in enumerate(seqs):
     np.testing.assert_allclose(y[g, slots[g]], np_block(params, s), rtol=1e-4, atol=1e-4)
   assert np.all(y[~mask] == 0.0)
   # The same sequences without padding (all-valid rows, mask None) give the same outputs.
-  y_plain = np.asarray(block.apply(params, seqs[0][None]))
+  y_plain = _apply(block, params, seqs[0][None])
   np.testing.assert_allclose(y_plain[0], y[0, slots[0]], rtol=1e-5, atol=1e-5)
 
 
-def test_backward_direction_equals_forward_on_flipped_sequence():
+def test_backward_direction_equals_forward_on_flipped_sequence(params):
   """Swapping the two directions' parameters and flipping the valid tokens' order in place
   (padding stays where it is) flips the output: so the backward branch is exactly the forward
   computation on the flipped sequence, and padding does not disturb that."""
   rng = np.random.default_rng(2)
-  block = MambaBlock(D_MODEL, d_state=D_STATE)
-  params = _randomize(_init(block), 5)
+  block = BLOCK
   p = dict(params["params"])
   swapped = dict(p)
   for a, b in (("conv1d", "conv1d_b"), ("x_proj", "x_proj_b"), ("dt_proj", "dt_proj_b"),
@@ -186,31 +205,28 @@ def test_backward_direction_equals_forward_on_flipped_sequence():
   x_flip = x.copy()
   for g, pos in enumerate(slots):
     x_flip[g, pos] = x[g, pos[::-1]]
-  y = np.asarray(block.apply(params, x, mask))
-  y_flip = np.asarray(block.apply({"params": swapped}, x_flip, mask))
+  y = _apply(block, params, x, mask)
+  y_flip = _apply(block, {"params": swapped}, x_flip, mask)
   for g, pos in enumerate(slots):
     np.testing.assert_allclose(y_flip[g, pos], y[g, pos[::-1]], rtol=1e-4, atol=1e-4)
 
 
-def test_drop_path_per_group():
+def test_drop_path_per_group(params):
   block = MambaBlock(D_MODEL, d_state=D_STATE, drop_path=0.5)
-  params = _init(block, g=16)
   x = jax.random.normal(jax.random.PRNGKey(9), (16, 6, D_MODEL))
   mask = jnp.ones((16, 6), bool)
-  y_det = np.asarray(block.apply(params, x, mask))
-  y = np.asarray(block.apply(params, x, mask, deterministic=False,
-                             rngs={"dropout": jax.random.PRNGKey(4)}))
+  y_det = _apply(block, params, x, mask)
+  y = _apply(block, params, x, mask, deterministic=False, rngs={"dropout": jax.random.PRNGKey(4)})
   xn = np.asarray(x)
   dropped = np.all(np.isclose(y, xn, atol=1e-6), axis=(1, 2))
   kept = np.all(np.isclose(y, xn + 2.0 * (y_det - xn), atol=1e-4), axis=(1, 2))
   assert np.all(dropped | kept) and dropped.any() and kept.any()
-  with pytest.raises(Exception):
-    block.apply(params, x, mask, deterministic=False)  # no 'dropout' rng
+  with pytest.raises(Exception, match="dropout"):
+    jax.eval_shape(lambda p: block.apply(p, x, mask, deterministic=False), params)  # no rng
 
 
-def test_grad_under_jit_padding_gets_zero_gradient():
-  block = MambaBlock(D_MODEL, d_state=D_STATE)
-  params = _init(block)
+def test_grad_under_jit_padding_gets_zero_gradient(params):
+  block = BLOCK
   x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, D_MODEL))
   mask = jnp.array([[1, 1, 0, 1, 1, 0], [0, 1, 1, 1, 1, 1]], bool)
 
@@ -223,15 +239,14 @@ def test_grad_under_jit_padding_gets_zero_gradient():
   assert np.abs(np.asarray(gx)[np.asarray(mask)]).sum() > 0
 
 
-def test_value_errors():
-  block = MambaBlock(D_MODEL, d_state=D_STATE)
-  params = _init(block)
+def test_value_errors(params):
+  block = BLOCK
   x = jnp.zeros((2, 6, D_MODEL))
   with pytest.raises(ValueError, match="x must be"):
-    block.apply(params, jnp.zeros((2, 6, D_MODEL + 1)), jnp.ones((2, 6), bool))
+    jax.eval_shape(block.apply, params, jnp.zeros((2, 6, D_MODEL + 1)), jnp.ones((2, 6), bool))
   with pytest.raises(ValueError, match="x must be"):
-    block.apply(params, jnp.zeros((6, D_MODEL)), jnp.ones((6,), bool))
+    jax.eval_shape(block.apply, params, jnp.zeros((6, D_MODEL)), jnp.ones((6,), bool))
   with pytest.raises(ValueError, match="mask must have shape"):
-    block.apply(params, x, jnp.ones((2, 5), bool))
+    jax.eval_shape(block.apply, params, x, jnp.ones((2, 5), bool))
   with pytest.raises(ValueError, match="mask must be bool"):
-    block.apply(params, x, jnp.ones((2, 6), jnp.int32))
+    jax.eval_shape(block.apply, params, x, jnp.ones((2, 6), jnp.int32))

@@ -38,12 +38,12 @@ def dense_conv_at_sites(feats, coords, mask, kernel, shape, batch):
   return np.where(mask[:, None], out[coords[:, 0], coords[:, 1], coords[:, 2], coords[:, 3]], 0)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_subm_conv3d_equals_dense_conv(seed):
+@pytest.mark.parametrize("seed,row_chunk", [(0, None), (1, 8)])
+def test_subm_conv3d_equals_dense_conv(seed, row_chunk):
   feats, coords, mask = random_voxels(seed)
   kernel = np.random.default_rng(seed + 10).normal(size=(3, 3, 3, 3, 5)).astype(np.float32)
-  f = jax.jit(sparse.subm_conv3d, static_argnums=(4, 5))
-  out = np.asarray(f(feats, coords, mask, kernel, SHAPE, B))
+  f = jax.jit(sparse.subm_conv3d, static_argnums=(4, 5, 8))
+  out = np.asarray(f(feats, coords, mask, kernel, SHAPE, B, None, None, row_chunk))
   ref = dense_conv_at_sites(feats, coords, mask, kernel, SHAPE, B)
   np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
   assert not out[~mask].any()
@@ -63,13 +63,14 @@ def test_neighbor_table_matches_dict(k):
       assert nb[i, o] == want
 
 
-def test_subm_conv3d_gradient_matches_dense():
+@pytest.mark.parametrize("row_chunk", [None, 6])
+def test_subm_conv3d_gradient_matches_dense(row_chunk):
   feats, coords, mask = random_voxels(4, n_valid=25, c=2)
   kernel = np.random.default_rng(5).normal(size=(3, 3, 3, 2, 3)).astype(np.float32)
   w = np.random.default_rng(6).normal(size=(feats.shape[0], 3)).astype(np.float32)
 
   def sparse_loss(f, k):
-    return jnp.sum(sparse.subm_conv3d(f, coords, mask, k, SHAPE, B) * w)
+    return jnp.sum(sparse.subm_conv3d(f, coords, mask, k, SHAPE, B, row_chunk=row_chunk) * w)
 
   def dense_loss(f, k):
     dense = sparse.scatter_dense(f, coords, mask, SHAPE, B)

@@ -28,8 +28,8 @@ def _head(**kw):
 
 # ----------------------------------------------------------------------------- targets
 def test_gaussian_radius_hand_values():
-  # h = w = 4, overlap 0.1: third root (-6.4 + sqrt(6.4^2 + 4 * 0.4 * 14.4)) / 2 = (-6.4 + 8) / 2 = 0.8.
-  np.testing.assert_allclose(float(tg.gaussian_radius(4.0, 4.0, 0.1)), 0.8, rtol=1e-6)
+  # h = w = 4, overlap 0.1: a3 = 0.4, b3 = -1.6, c3 = -14.4 -> (-1.6 + sqrt(2.56 + 23.04)) / 2.
+  np.testing.assert_allclose(float(tg.gaussian_radius(4.0, 4.0, 0.1)), (-1.6 + np.sqrt(25.6)) / 2, rtol=1e-6)
   # h = w = 20: (-8 + sqrt(640)) / 2.
   np.testing.assert_allclose(float(tg.gaussian_radius(20.0, 20.0, 0.1)), (-8 + np.sqrt(640.0)) / 2, rtol=1e-6)
   # h=2, w=30: r1 = (32 + sqrt(32^2 - 4*60*0.9/1.1)) / 2 and r3 = (-6.4 + sqrt(6.4^2 + 1.6*54)) / 2.
@@ -227,7 +227,7 @@ def test_decode_scores_range_and_class_nms():
   boxes[1, 0] += 0.1           # overlaps box 0 (both pedestrians -> NMS)
   boxes[2:4, 3:5] = [4.0, 1.8]  # two overlapping cars: no NMS for class 0
   boxes[3, 0] += 0.1
-  boxes[4, 0] = 20.0           # outside post_center_range
+  boxes[4, 0] = 40.0           # outside post_center_range (+-30 m in the tiny config)
   labels = np.array([8, 8, 0, 0, 0], np.int32)
   codes = np.asarray(head.encode_boxes(boxes))
   logits = np.full((5, k), -3.0, np.float32)
@@ -268,16 +268,16 @@ def test_tiny_head_overfits_two_boxes():
     return head.loss(out, batch)[0], upd["batch_stats"]
 
   @jax.jit
-  def train(params, stats):
-    def body(carry, _):
-      p, s, o = carry
-      (l, s), g = jax.value_and_grad(loss_fn, has_aux=True)(p, s)
-      u, o = opt.update(g, o, p)
-      return (optax.apply_updates(p, u), s, o), l
-    (params, stats, _), losses = jax.lax.scan(body, (params, stats, opt.init(params)), None, length=300)
-    return params, stats, losses
+  def step(p, s, o):
+    (l, s), g = jax.value_and_grad(loss_fn, has_aux=True)(p, s)
+    u, o = opt.update(g, o, p)
+    return optax.apply_updates(p, u), s, o, l
 
-  params, stats, losses = train(v["params"], v["batch_stats"])
+  params, stats, state = v["params"], v["batch_stats"], opt.init(v["params"])
+  losses = []
+  for _ in range(300):
+    params, stats, state, l = step(params, stats, state)
+    losses.append(float(l))
   losses = np.asarray(losses)
   assert np.isfinite(losses).all() and losses[-10:].mean() < losses[0] / 10
   out = head.apply({"params": params, "batch_stats": stats}, bev, train=True, mutable=["batch_stats"])[0]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -113,3 +113,164 @@ def count_params(config: Any, by_module: bool = False):
     return total
   parts = {k: int(sum(math.prod(x.shape) for x in jax.tree.leaves(v))) for k, v in shapes.items()}
   return total, parts
+
+
+def load_points(path: str) -> np.ndarray:
+  """Reads a point file (nuScenes .pcd.bin 5 cols, KITTI .bin 4 cols, .npy, Livox .csv) via
+  `data/io.py` -> float32 (N, F)."""
+  from mambakd_jax.data import io as pio
+  return np.asarray(pio.load_points(path), np.float32)
+
+
+def stack_sweeps(points: np.ndarray, num_sweeps: int = 10, step_m: float = 0.5,
+                 dt_s: float = 0.05) -> np.ndarray:
+  """A multi-sweep-sized cloud from one frame: sweep k is the frame moved by k * step_m along x
+  (ego motion of 10 m/s at 20 Hz) with time lag k * dt_s in column 4. (P * num_sweeps, 5)."""
+  p = np.asarray(points, np.float32)
+  if p.ndim != 2 or p.shape[1] < 3:
+    raise ValueError(f"points must be (N, F>=3), got {p.shape}")
+  base = np.zeros((len(p), 5), np.float32)
+  base[:, :min(4, p.shape[1])] = p[:, :min(4, p.shape[1])]
+  out = []
+  for k in range(int(num_sweeps)):
+    s = base.copy()
+    s[:, 0] -= k * step_m
+    s[:, 4] = k * dt_s
+    out.append(s)
+  return np.concatenate(out, axis=0)
+
+
+def synthetic_frame(config: Any, seed: int = 0, num_points: Optional[int] = None) -> np.ndarray:
+  """A LiDAR-like frame inside the config's range: a ground ring pattern plus box-shaped objects."""
+  rng = np.random.default_rng(seed)
+  r = config.data.point_cloud_range
+  n = int(num_points or min(int(config.data.max_points), 200_000))
+  ng = n * 2 // 3
+  rad = np.sqrt(rng.uniform(4.0, max(r[3], r[4]) ** 2, ng))
+  ang = rng.uniform(-np.pi, np.pi, ng)
+  ground = np.stack([rad * np.cos(ang), rad * np.sin(ang), np.full(ng, r[2] + 0.3 * (r[5] - r[2]))], 1)
+  no = n - ng
+  centres = rng.uniform([r[0] * 0.8, r[1] * 0.8], [r[3] * 0.8, r[4] * 0.8], size=(max(1, no // 200), 2))
+  obj = centres[rng.integers(0, len(centres), no)] + rng.normal(0, [1.0, 0.5], size=(no, 2))
+  objz = r[2] + (r[5] - r[2]) * rng.uniform(0.3, 0.6, no)
+  pts = np.concatenate([ground, np.concatenate([obj, objz[:, None]], 1)], 0)
+  feats = np.zeros((len(pts), max(5, _num_features(config))), np.float32)
+  feats[:, :3] = pts
+  feats[:, 3] = rng.uniform(0, 255, len(pts))
+  return feats[:, :_num_features(config)]
+
+
+# ----------------------------------------------------------------------------- activations
+_LEAF_TYPES = ("Dense", "DenseGeneral", "Conv", "ConvTranspose", "DepthwiseConv1D", "Einsum")
+# Modules that run a functional sparse conv (subm_conv3d / strided sparse conv) themselves.
+_SPARSE_CONV_OWNERS = ("PatchMerging3D", "ShallowBranch", "SubMConvBNReLU", "StridedSparseConv")
+
+
+def count_activations(model: Any, variables: Any, batch: Mapping[str, Any]) -> jax.Array:
+  """Activations of one inference pass: the output elements of every conv / linear layer
+  (SparseKD / fvcore count outputs of conv, linear and matmul layers, not of norms or pointwise
+  ops). Rows of sparse voxel arrays, grouped Mamba sequences and point arrays are counted only
+  where valid (their mask); dense BEV maps and head queries are counted in full. The selective
+  scan itself is not a layer here, as the CUDA op is not one for fvcore. Returns an int count
+  (traceable: call under jit)."""
+  from flax import linen as nn
+  from mambakd_jax.ops.voxels import SparseVoxels
+
+  masks: List[jax.Array] = []
+  total: List[jax.Array] = []
+
+  def leaf_count(x: jax.Array, out: jax.Array) -> jax.Array:
+    for m in reversed(masks):
+      if tuple(m.shape) == tuple(x.shape[:-1]):
+        return jnp.sum(m.astype(jnp.float32)) * out.shape[-1]
+    return jnp.asarray(float(math.prod(out.shape)), jnp.float32)
+
+  def interceptor(next_fun, args, kwargs, context):
+    mod = context.module
+    name = type(mod).__name__
+    if context.method_name != "__call__":
+      return next_fun(*args, **kwargs)
+    pushed = 0
+    first = args[0] if args else None
+    if isinstance(first, SparseVoxels):
+      masks.append(first.mask)
+      pushed = 1
+    elif name == "MambaBlock" and len(args) >= 2 and args[1] is not None:
+      masks.append(jnp.asarray(args[1], bool))
+      pushed = 1
+    elif name == "DynamicVoxelVFE" and len(args) >= 2:
+      masks.append(jnp.asarray(args[1], bool).reshape(-1))
+      pushed = 1
+    try:
+      out = next_fun(*args, **kwargs)
+    finally:
+      for _ in range(pushed):
+        masks.pop()
+    if name in _LEAF_TYPES and isinstance(first, jax.Array):
+      total.append(leaf_count(first, out))
+    elif name in _SPARSE_CONV_OWNERS:
+      if name == "StridedSparseConv":
+        v = out[0]
+        total.append(jnp.sum(v.mask.astype(jnp.float32)) * v.num_channels)
+      elif isinstance(first, SparseVoxels):
+        ch = getattr(mod, "dim", None) or getattr(mod, "features", None) or first.num_channels
+        total.append(jnp.sum(first.mask.astype(jnp.float32)) * int(ch))
+    return out
+
+  with nn.intercept_methods(interceptor):
+    model.apply(variables, batch, train=False)
+  return sum(total[1:], total[0]) if total else jnp.zeros((), jnp.float32)
+
+
+# ----------------------------------------------------------------------------- latency
+def _device_string() -> str:
+  d = jax.devices()[0]
+  kind = getattr(d, "device_kind", "") or d.platform
+  return f"{d.platform}:{kind}" + (f" x{jax.device_count()}" if jax.device_count() > 1 else "")
+
+
+def time_fn(fn, args, runs: int, warmup: int) -> List[float]:
+  """Wall times (ms) of `fn(*args)` with block_until_ready, after `warmup` calls."""
+  for _ in range(max(0, int(warmup))):
+    jax.block_until_ready(fn(*args))
+  times = []
+  for _ in range(max(1, int(runs))):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    times.append((time.perf_counter() - t0) * 1e3)
+  return times
+
+
+def frame_batch(config: Any, points: Optional[np.ndarray]) -> Dict[str, np.ndarray]:
+  """Batch of one frame at the config's geometry (a synthetic frame when points is None).
+  V is config.data.max_voxels, raised to the frame's voxel count when that is larger (no drops)."""
+  if points is None:
+    points = synthetic_frame(config)
+  points = np.asarray(points, np.float32)
+  r = voxelize(points[:, :3], config.data.point_cloud_range, config.data.voxel_size, len(points))
+  nvox = int(r.mask.sum())
+  v = max(int(config.data.max_voxels), -(-nvox // 1024) * 1024)
+  return make_point_batch([points], config, max_points=len(points), max_voxels=v)
+
+
+def measure_complexity(config: Any, points: Optional[np.ndarray] = None, runs: int = 20,
+                       warmup: int = 3) -> Dict[str, Any]:
+  """params, activations, latency_ms (median), latency_p90_ms, device, num_voxels for batch 1.
+
+  `points` (P, F) numpy (None: `synthetic_frame`). Parameters are random (complexity does not
+  depend on the weights); inference mode (running BatchNorm statistics)."""
+  from mambakd_jax.models.detector import build_detector, init_detector
+  batch = frame_batch(config, points)
+  jb = {k: jnp.asarray(v) for k, v in batch.items()}
+  params = count_params(config)
+  variables = init_detector(config, jax.random.PRNGKey(0), batch)
+  model = build_detector(config)
+  acts = jax.jit(lambda v, b: count_activations(model, v, b))(variables, jb)
+  fwd = jax.jit(lambda v, b: model.apply(v, b, train=False).head)
+  times = time_fn(fwd, (variables, jb), runs, warmup)
+  return {
+      "params": int(params), "activations": int(round(float(acts))),
+      "latency_ms": float(np.median(times)), "latency_p90_ms": float(np.percentile(times, 90)),
+      "device": _device_string(), "num_points": int(batch["point_mask"].sum()),
+      "num_voxels": int(batch["voxel_mask"].sum()), "runs": int(runs), "warmup": int(warmup),
+  }

@@ -766,3 +766,77 @@ def make_baseline(config: Any, name: Optional[str] = None) -> Baseline:
 
   det_w = 1.0 - float(_knob(config.distill.baseline, "itkd_lambda", 0.5)) if name == "itkd" else 1.0
   return Baseline(name, module, init, loss, det_w)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training glue: the distillation step of a baseline (mirrors distill/step.py for method "ours").
+# ---------------------------------------------------------------------------------------------
+
+
+def init_baseline(kd: Baseline, student_fns: Any, student_variables: Any, teacher_fns: Any,
+                  teacher_variables: Any, batch: Mapping[str, Any], rng: Array) -> Any:
+  """Initial adapter variables of `kd` from one example batch (both nets in eval mode)."""
+  s_out, _ = student_fns.apply(student_variables, batch, False, rng)
+  t_out, _ = teacher_fns.apply(teacher_variables, batch, False, rng)
+  return kd.init(rng, s_out, jax.lax.stop_gradient(t_out), batch)
+
+
+def sparsekd_init(teacher_variables: Mapping[str, Any], student_variables: Mapping[str, Any],
+                  teacher_model_cfg: Any, student_model_cfg: Any) -> Tuple[Dict[str, Any], Dict[str, int]]:
+  """SparseKD teacher-guided init of a student's variables {"params", "batch_stats"?}."""
+  segs = tgi_segments(teacher_model_cfg, student_model_cfg)
+  out, counts = {}, {}
+  for col in ("params", "batch_stats"):
+    if col in student_variables and student_variables[col]:
+      out[col], c = teacher_guided_init(teacher_variables.get(col, {}), student_variables[col], segs)
+      for k, v in c.items():
+        counts[k] = counts.get(k, 0) + v
+    elif col in student_variables:
+      out[col] = student_variables[col]
+  return out, counts
+
+
+def make_baseline_distill_step(student_fns: Any, teacher_fns: Any, kd: Baseline,
+                               lr_fn: Optional[Callable] = None,
+                               label_kd_thresh: Optional[Sequence[float]] = None) -> Callable:
+  """step(state, teacher_variables, batch) -> (state, metrics) for a KD baseline; jit it.
+
+  state.params = {"detector": student params, "kd": adapter variables}. The teacher runs in eval
+  mode under stop_gradient; total = kd.det_loss_weight * L_det + L_kd. With `label_kd_thresh`
+  (SparseKD label KD, per-class score thresholds) the student's detection targets also contain
+  the teacher's confident decoded boxes (`merge_teacher_labels`); the KD masks use the real GT.
+  """
+  import optax  # local: keeps the loss functions above free of training imports
+
+  def step(state, teacher_variables, batch):
+    rng, step_rng = jax.random.split(state.rng)
+    t_out, _ = teacher_fns.apply(teacher_variables, batch, False, step_rng)
+    t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
+    s_batch = dict(batch)
+    if label_kd_thresh is not None:
+      dets = teacher_fns.decode(t_out)
+      boxes, labels, mask = merge_teacher_labels(batch["gt_boxes"], batch["gt_labels"], batch["gt_mask"],
+                                                 dets.boxes, dets.scores, dets.labels, dets.mask,
+                                                 label_kd_thresh)
+      s_batch.update(gt_boxes=boxes, gt_labels=labels, gt_mask=mask)
+
+    def loss_of(params):
+      s_out, bs = student_fns.apply({"params": params["detector"], "batch_stats": state.batch_stats},
+                                    s_batch, True, step_rng)
+      l_gt, gt_metrics = student_fns.loss(s_out, s_batch)
+      l_kd, kd_metrics = kd.loss(params["kd"], s_out, t_out, batch)
+      return kd.det_loss_weight * l_gt + l_kd, (gt_metrics, kd_metrics, l_gt, l_kd, bs)
+
+    (loss, (gt_m, kd_m, l_gt, l_kd, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+    new = state.apply_gradients_if_finite(grads, loss, bs, rng)
+    metrics = dict(gt_m)
+    metrics.update(kd_m)
+    metrics.update(loss=loss, loss_gt=l_gt, loss_kd=l_kd, grad_norm=optax.tree.norm(grads),
+                   nonfinite_in_row=new.nonfinite_in_row, nonfinite_total=new.nonfinite_total)
+    if label_kd_thresh is not None:
+      metrics["kd_label_boxes"] = jnp.sum(s_batch["gt_mask"]) - jnp.sum(batch["gt_mask"])
+    if lr_fn is not None:
+      metrics["lr"] = lr_fn(state.step)
+    return new, metrics
+
+  return step

@@ -193,6 +193,19 @@ def detections_to_submission(detections: Mapping[str, Mapping[str, np.ndarray]],
   return sub
 
 
+def from_batch(sample_tokens: Sequence[str], boxes: np.ndarray, scores: np.ndarray,
+               labels: np.ndarray, mask: np.ndarray) -> Dict[str, Dict[str, np.ndarray]]:
+  """Padded head output (B, K, 9) boxes, (B, K) scores / labels / mask -> `detections` dict."""
+  boxes, scores = np.asarray(boxes), np.asarray(scores)
+  labels, mask = np.asarray(labels), np.asarray(mask, bool)
+  if boxes.ndim != 3 or boxes.shape[:2] != scores.shape or scores.shape != labels.shape or \
+      labels.shape != mask.shape or len(sample_tokens) != boxes.shape[0]:
+    raise ValueError(f"from_batch: tokens {len(sample_tokens)}, boxes {boxes.shape}, scores "
+                     f"{scores.shape}, labels {labels.shape}, mask {mask.shape} disagree")
+  return {t: {"boxes": boxes[i][mask[i]], "scores": scores[i][mask[i]],
+              "labels": labels[i][mask[i]]} for i, t in enumerate(sample_tokens)}
+
+
 def _is_num_list(v: Any, n: int) -> bool:
   return (isinstance(v, (list, tuple)) and len(v) == n and
           all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
@@ -242,13 +255,15 @@ def validate_submission(sub: Mapping[str, Any], sample_tokens: Optional[Iterable
       if min(b["size"]) <= 0:
         raise ValueError(f"box of sample {token}: sizes must be > 0, got {b['size']}")
       if abs(np.linalg.norm(b["rotation"]) - 1.0) > 1e-3:
-        raise ValueError(f"box of sample {token}: rotation {b['rotation']} is not a unit quaternion")
+        raise ValueError(f"box of sample {token}: rotation {b['rotation']} is not a unit "
+                         "quaternion")
       if b.get("detection_name") not in nm.DETECTION_NAMES:
         raise ValueError(f"box of sample {token}: unknown detection_name "
                          f"{b.get('detection_name')!r}")
       s = b.get("detection_score")
       if not isinstance(s, float) or not math.isfinite(s):
-        raise ValueError(f"box of sample {token}: detection_score must be a finite float, got {s!r}")
+        raise ValueError(f"box of sample {token}: detection_score must be a finite float, "
+                         f"got {s!r}")
       if "attribute_name" not in b or b["attribute_name"] not in attrs:
         raise ValueError(f"box of sample {token}: attribute_name must be one of {sorted(attrs)}, "
                          f"got {b.get('attribute_name')!r}")

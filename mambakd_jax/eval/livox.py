@@ -92,6 +92,26 @@ def evaluate_livox(gt_boxes: Sequence[np.ndarray], gt_labels: Sequence[np.ndarra
           "dist_th": dist_th}
 
 
+def evaluate_livox_records(gt_records: Sequence[Mapping[str, Any]],
+                           predictions: Sequence[Mapping[str, np.ndarray]],
+                           class_names: Sequence[str], **kwargs: Any) -> Dict[str, Any]:
+  """`evaluate_livox` on info records (`gt_boxes` (N, >=7), `gt_names`, as data/custom.py builds)
+  and per-sample predictions {"boxes", "scores", "labels"} in the same order. GT whose name is not
+  in class_names is ignored."""
+  if len(gt_records) != len(predictions):
+    raise ValueError(f"{len(gt_records)} GT records but {len(predictions)} predictions")
+  index = {n: i for i, n in enumerate(class_names)}
+  gb, gl = [], []
+  for r in gt_records:
+    keep = np.asarray([n in index for n in r["gt_names"]], bool).reshape(-1)
+    boxes = np.asarray(r["gt_boxes"], np.float64).reshape(len(keep), -1)
+    gb.append(boxes[keep])
+    gl.append(np.asarray([index[n] for n, k in zip(r["gt_names"], keep) if k], np.int64))
+  return evaluate_livox(gb, gl, [p["boxes"] for p in predictions],
+                        [p["scores"] for p in predictions], [p["labels"] for p in predictions],
+                        class_names, **kwargs)
+
+
 def livox_table(rows: Mapping[str, Mapping[str, Any]],
                 class_order: Sequence[str] = PAPER_CLASS_ORDER, bold_best: bool = True) -> str:
   """Markdown table like the paper's Livox table.

@@ -211,7 +211,8 @@ def validation_curve(histories: Mapping[str, Sequence[Tuple[float, float]]], pat
   return _save(fig, path)
 
 
-def plot_validation_curve(history: Any, path: str, title: str = "Validation mAP over training epochs",
+def plot_validation_curve(history: Any, path: str,
+                          title: str = "Validation mAP over training epochs",
                           name: str = "model") -> str:
   """Adapter for training logs: history = [{"epoch": e, "mAP": m, ...}, ...] (one model) or
   {model name: such a list}; mAP in [0, 1]. Rows without a finite mAP are skipped."""
