@@ -1,10 +1,11 @@
 """Loader throughput (samples/s) at demo size with 0 / 1 / 2 worker threads, vs the training step.
 
-    python benchmarks/loader.py [--workdir /tmp/mambakd_bench] [--batches 12] [--no-model]
+    python benchmarks/loader.py [--workdir /tmp/mambakd_bench] [--batches 12] [--with-model]
 
 The synthetic demo dataroot is generated into <workdir>/data on first use (cached afterwards).
-The training-step column is the jitted forward + backward of the demo detector on the same batches
-(CPU here); the loader keeps up when its samples/s exceed the step's.
+With --with-model it also times the jitted forward + backward of the demo detector on the same
+batch (the loader keeps up when its samples/s exceed the step's). That row is opt-in because
+compiling the demo detector on a 2-core CPU takes several minutes.
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def main() -> None:
   ap.add_argument("--workdir", default="/tmp/mambakd_bench")
   ap.add_argument("--batches", type=int, default=12)
   ap.add_argument("--steps", type=int, default=3)
-  ap.add_argument("--no-model", action="store_true")
+  ap.add_argument("--with-model", action="store_true")
   a = ap.parse_args()
   from mambakd_jax.config import make_config  # pylint: disable=g-import-not-at-top
   from mambakd_jax.data.pipeline import make_dataset  # pylint: disable=g-import-not-at-top
@@ -86,20 +87,29 @@ def main() -> None:
         f"prep/cache load {prep:.1f} s")
   rows = []
   for w in (0, 1, 2):
-    rows.append((f"loader, {w} worker thread{'s' if w != 1 else ''}" if w else "loader, main thread",
-                 time_loader(ds, bs, w, a.batches)))
-  if not a.no_model:
+    name = f"loader, {w} worker thread{'s' if w != 1 else ''}" if w else "loader, main thread"
+    rows.append((name, time_loader(ds, bs, w, a.batches)))
+  # get_batch (used by train/loop.StepSampler) with its per-sample thread pool
+  t = time.perf_counter()
+  for s in range(a.batches):
+    ds.get_batch([(2 * s) % len(ds), (2 * s + 1) % len(ds)], 1)
+  rows.append((f"get_batch, {int(cfg.data.num_workers)} sample threads",
+               a.batches * bs / (time.perf_counter() - t)))
+  base = rows[0][1]
+
+  def show(rs):
+    print(f"{'what':60s} {'samples/s':>10s} {'vs main thread':>15s}")
+    for name, v in rs:
+      print(f"{name:60s} {v:10.2f} {v / base:14.2f}x", flush=True)
+
+  show(rows)
+  if a.with_model:
     try:
       sps, comp, loss = time_train_step(cfg, ds, bs, a.steps)
-      rows.append((f"train step fwd+bwd (compile {comp:.0f} s, loss {loss:.3f})", sps))
+      print(f"train step fwd+bwd (compile {comp:.0f} s, loss {loss:.3f}): {sps:.2f} samples/s; "
+            f"loader (2 workers) / train step = {rows[2][1] / sps:.2f}", flush=True)
     except Exception as e:  # pylint: disable=broad-except
       print(f"train step: skipped ({type(e).__name__}: {str(e)[:200]})")
-  base = rows[0][1]
-  print(f"{'what':60s} {'samples/s':>10s} {'vs main thread':>15s}")
-  for name, v in rows:
-    print(f"{name:60s} {v:10.2f} {v / base:14.2f}x")
-  if not a.no_model and len(rows) == 4:
-    print(f"loader (2 workers) / train step = {rows[2][1] / rows[3][1]:.2f}")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,8 @@
    gather-GEMM-scatter over a dense lookup table (spconv's rulebook algorithm, on real pairs
    only) and spconv's quoted CPU figures (~25-30 ms with rulebook, ~15 ms cached, C=64, 20k).
 
+3. LION window grouping of the whole 10-sweep voxel set (one direction, identity-like fn).
+
 Peak memory: `tracemalloc` for host numpy code; XLA's compiled memory analysis
 (arguments + outputs + temporaries) for jitted code.
 """
@@ -24,6 +26,7 @@ import os
 import platform
 import time
 import tracemalloc
+import warnings
 from typing import Callable, List, Tuple
 
 import jax
@@ -31,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mambakd_jax.data.voxelize import voxelize
-from mambakd_jax.ops import sparse
+from mambakd_jax.ops import sparse, window
 
 PCR = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
 VS = [0.3, 0.3, 0.25]
@@ -170,7 +173,9 @@ def main() -> None:
        f"{'peak MiB':>9}{'naive np ms':>12}{'naive/ours':>11}{'spconv ms':>10}{'cached/spconv':>14}{'max|err|':>10}")
   rng = np.random.default_rng(0)
   for n in (20_000, 30_000):
-    res = voxelize(sweeps, PCR, VS, n)
+    with warnings.catch_warnings():  # capacity N is meant to cut the voxel set here
+      warnings.simplefilter("ignore")
+      res = voxelize(sweeps, PCR, VS, n)
     coords = np.concatenate([np.zeros((n, 1), np.int32), res.coords], axis=1)
     mask = res.mask
     cj, mj = jnp.asarray(coords), jnp.asarray(mask)
@@ -194,6 +199,20 @@ def main() -> None:
       spc = 15.0 * (n / 20_000) * (c / 64) ** 2  # cached spconv, scaled by work
       emit(f"{n:7d}{c:5d}{per_vox:8.1f}{tab_ms:10.1f}{full_ms:14.1f}{cached_ms:15.1f}{max(full_mib, cached_mib):9.0f}"
            f"{naive_ms:12.0f}{naive_ms / cached_ms:11.2f}{spc:10.1f}{cached_ms / spc:14.2f}{err:10.2e}")
+  emit("")
+  emit("LION window grouping (jit): window_sort_order + make_groups + gather + scatter, C=128, one direction")
+  emit(f"{'N':>7}{'window (x,y,z)':>16}{'G':>6}{'groups':>8}{'ms':>9}{'peak MiB':>10}")
+  res = voxelize(sweeps, PCR, VS, 200_000)
+  n = int(res.mask.sum())
+  coords = jnp.asarray(np.concatenate([np.zeros((len(res.mask), 1), np.int32), res.coords], axis=1))
+  mask = jnp.asarray(res.mask)
+  feats = jnp.asarray(rng.normal(size=(len(res.mask), 128)).astype(np.float32))
+  for win, g in (((13, 13, 32), 4096), ((13, 13, 8), 1024)):
+    def one_pass(f, c, m, win=win, g=g):
+      return window.lion_layer_apply(f, c, m, SHAPE, 1, win, g, "x", True, lambda x, mk: x * 2.0)
+    ms, mib = jit_time(one_pass, (feats, coords, mask), args.repeats)
+    ng = window.default_num_groups(len(res.mask), g, 1)
+    emit(f"{n:7d}{str(win):>16}{g:6d}{ng:8d}{ms:9.1f}{mib:10.0f}")
   emit("")
   emit("spconv columns: the issue's spconv 2.3.8 CPU figures (PointToVoxel 12 ms / 300k points; SubMConv3d "
        "C=64, 20k voxels ~15 ms cached), scaled linearly in points, voxels and C^2; not re-measured here.")

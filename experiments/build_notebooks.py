@@ -67,45 +67,47 @@ On Colab, run `!pip install -e .` in the repository folder and restart the runti
       code(SETUP),
       md("## 2. Synthetic data\n\nA nuScenes-format dataroot (LiDAR sweeps, annotations, maps) is written into the workdir."),
       code(r'''
+from mambakd_jax import pipeline
 from mambakd_jax.config import make_config
-from mambakd_jax.data.pipeline import make_dataset
 teacher_cfg = make_config(SCALE, name="teacher")
-train_ds = make_dataset(teacher_cfg, "train", train=True, workdir=WORKDIR, progress=False)
-val_ds = make_dataset(teacher_cfg, "val", train=False, workdir=WORKDIR, progress=False)
+train_ds, val_ds = pipeline.datasets(teacher_cfg, WORKDIR)      # generated once into WORKDIR/data
 sample = val_ds.get_batch([0])
 print(len(train_ds), "train /", len(val_ds), "val samples;", {k: v.shape for k, v in sample.items()})
 '''),
-      md("## 3. Train a tiny teacher\n\nThe multi-branch Mamba teacher (shallow + deep LION branches per block)."),
+      md("## 3. Train a tiny teacher\n\nThe multi-branch Mamba teacher (shallow + deep LION branches per block), evaluated on the validation split at the end."),
       code(r'''
-from mambakd_jax import pipeline_api as api
 t0 = time.time()
-teacher = api.train_detector(teacher_cfg, os.path.join(WORKDIR, "teacher"), seed=0)
-print(f"teacher trained in {time.time() - t0:.0f} s; last loss {teacher['last_loss']:.3f}")
+t_vars, t_res = pipeline.train_detector(teacher_cfg, os.path.join(WORKDIR, "teacher"), train_ds, val_ds, desc="teacher")
+print(f"teacher: {t_res.steps_run} steps in {time.time() - t0:.0f} s; last loss {t_res.last_metrics.get('loss'):.3f}")
 '''),
-      md("## 4. Distil a pruned student\n\n`student_h` (width 0.75/0.5/0.5, depth 0.25), box-aware Mamba feature KD + head KD."),
+      md("## 4. Distil a pruned student\n\n`student_h` (widths 0.75 / 0.5 / 0.5, depth 0.25) with the box-aware Mamba feature KD + head KD (`config.distill.method = 'ours'`)."),
       code(r'''
 student_cfg = make_config(SCALE, name="student_h", width_3db=0.75, width_bb=0.5, width_dh=0.5, depth_3db=0.25)
 t0 = time.time()
-student = api.distill_student(student_cfg, teacher_cfg, teacher["workdir"],
-                              os.path.join(WORKDIR, "student_h_kd"), seed=0)
-print(f"student distilled in {time.time() - t0:.0f} s; last loss {student['last_loss']:.3f}")
+s_vars, s_res = pipeline.distill_student(student_cfg, teacher_cfg, t_vars, os.path.join(WORKDIR, "student_h_kd"),
+                                         train_ds, val_ds)
+print(f"student: {s_res.steps_run} steps in {time.time() - t0:.0f} s; last KD feature loss "
+      f"{s_res.last_metrics.get('kd_feat', float('nan')):.4f}")
 '''),
-      md("## 5. Evaluate\n\nnuScenes detection metrics (mAP, NDS, TP errors) on the synthetic validation split."),
+      md("## 5. Evaluate\n\nnuScenes detection metrics (mAP, NDS) on the synthetic validation split, computed at the end of each training (`history`)."),
       code(r'''
-res_t = api.evaluate(teacher_cfg, teacher["workdir"])
-res_s = api.evaluate(student_cfg, student["workdir"])
-for name, r in (("teacher", res_t), ("student_h + KD", res_s)):
-  print(f"{name:>15}: mAP {r['mAP']:.4f}  NDS {r['NDS']:.4f}  params {r.get('params', float('nan'))}")
+for name, res in (("teacher", t_res), ("student_h + KD", s_res)):
+  last = res.history[-1] if res.history else {}
+  print(f"{name:>15}: mAP {last.get('mAP', float('nan')):.4f}  NDS {last.get('NDS', float('nan')):.4f}")
+from mambakd_jax.bench.complexity import count_params
+print("params: teacher", count_params(teacher_cfg), "| student", count_params(student_cfg))
 '''),
-      md("## 6. BEV pictures\n\nGround truth in red, student predictions in blue."),
+      md("## 6. BEV pictures\n\nGround truth in red, student predictions in blue (scores > 0.1)."),
       code(r'''
 from IPython.display import Image, display
 from mambakd_jax.eval.plots import bev_plot
-pred = api.predict(student_cfg, student["workdir"], sample)
-m = sample["gt_mask"][0]
-path = bev_plot(sample["points"][0][sample["point_mask"][0]], sample["gt_boxes"][0][m], pred["boxes"],
-                os.path.join(WORKDIR, "bev_student.png"), pred_scores=pred["scores"], score_thresh=0.1,
-                title="student_h + KD (synthetic val sample 0)")
+from mambakd_jax.train import loop
+fns = loop.detector_fns(student_cfg)
+det = jax.device_get(jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))(s_vars, sample))
+pm, gm = np.asarray(det.mask[0], bool), sample["gt_mask"][0]
+path = bev_plot(sample["points"][0][sample["point_mask"][0]], sample["gt_boxes"][0][gm], np.asarray(det.boxes[0])[pm],
+                os.path.join(WORKDIR, "bev_student.png"), pred_scores=np.asarray(det.scores[0])[pm], score_thresh=0.1,
+                title="student_h + KD, synthetic val sample 0")
 display(Image(filename=path))
 '''),
       md("""

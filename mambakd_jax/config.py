@@ -140,7 +140,7 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
   # Sparse-conv encoder (type "sparse_conv", the CenterPoint baseline): per level a strided
   # sparse conv (kernel = stride, zyx; none at [1,1,1]) then `conv_blocks` submanifold res blocks.
   b.conv_channels = [16, 32, 64, 128]
-  b.conv_blocks = [1, 2, 3, 3]
+  b.conv_blocks = [2, 2, 2, 2]     # SparseBasicBlocks per level (VoxelResBackBone8x)
   b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [2, 1, 1]]
   b.conv_out_channels = 128
   b.conv_out_stride = [2, 1, 1]

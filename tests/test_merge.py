@@ -1,7 +1,6 @@
 """Voxel merging / diffusion / expanding vs naive Python dict implementations."""
 
 import itertools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -112,9 +111,10 @@ def test_patch_merging_and_expanding_match_naive(diffusion, down):
   feats, coords, mask = random_voxels(5, n_valid=30, c=4)
   vox = SparseVoxels(jnp.asarray(feats), jnp.asarray(coords), jnp.asarray(mask), SHAPE, B)
   mod = merge.PatchMerging3D(dim=4, down_scale_xyz=down, diffusion=diffusion, diff_scale=0.2)
-  params = jax.jit(mod.init)(jax.random.PRNGKey(0), vox)
+  shapes = jax.eval_shape(mod.init, jax.random.PRNGKey(0), vox)  # no compile needed for init
+  rng = np.random.default_rng(1)
   params = jax.tree_util.tree_map(
-      lambda p: p + 0.1 * jax.random.normal(jax.random.PRNGKey(1), p.shape), params)  # non-trivial LN
+      lambda q: jnp.asarray(rng.normal(0.5 if q.ndim == 1 else 0.0, 0.3, q.shape), jnp.float32), shapes)
   parent, c2p = jax.jit(mod.apply)(params, vox)
   p = jax.tree_util.tree_map(np.asarray, params["params"])
 

@@ -280,8 +280,8 @@ def test_tiny_head_overfits_two_boxes():
     losses.append(float(l))
   losses = np.asarray(losses)
   assert np.isfinite(losses).all() and losses[-10:].mean() < losses[0] / 10
-  out = head.apply({"params": params, "batch_stats": stats}, bev, train=True, mutable=["batch_stats"])[0]
-  det = head.decode(out)
+  det = jax.jit(lambda p, s: head.decode(
+      head.apply({"params": p, "batch_stats": s}, bev, train=True, mutable=["batch_stats"])[0]))(params, stats)
   for g, c in zip(gt[0, :2], lab[0, :2]):
     sel = np.nonzero(np.asarray(det.mask[0]) & (np.asarray(det.labels[0]) == c))[0]
     best = sel[np.argmax(np.asarray(det.scores[0])[sel])]
@@ -298,3 +298,15 @@ def test_build_head_and_bad_input():
     build_head(cfg)
   with pytest.raises(ValueError, match="B, H, W, C"):
     _head().init(jax.random.PRNGKey(0), jnp.zeros((16, 16, 4)), False)
+
+
+def test_loss_without_gt_is_finite_and_geometry_is_checked():
+  head = _head()
+  bev = jnp.asarray(np.random.default_rng(0).normal(size=(1, 16, 16, 8)), jnp.float32)
+  v = jax.jit(lambda k, x: head.init(k, x, train=False))(jax.random.PRNGKey(0), bev)
+  batch = {"gt_boxes": jnp.zeros((1, 3, 9)), "gt_labels": jnp.full((1, 3), -1, jnp.int32),
+           "gt_mask": jnp.zeros((1, 3), bool)}
+  total, m = jax.jit(lambda v: head.loss(head.apply(v, bev, train=False), batch))(v)
+  assert np.isfinite(float(total)) and float(m["num_pos"]) == 0 and float(m["loss_bbox"]) == 0
+  with pytest.raises(ValueError, match="geometry"):
+    head.init(jax.random.PRNGKey(0), jnp.zeros((1, 8, 8, 4)), False)

@@ -71,12 +71,11 @@ def naive_vfe(params, pts, pm, pv, vc, vm, train, stats=None):
 def test_vfe_matches_naive(train):
   pts, pm, pv, vc, vm = _batch(0)
   mod = DynamicVoxelVFE(num_filters=(8, 6), point_cloud_range=PCR, voxel_size=VS)
-  variables = jax.jit(mod.init, static_argnums=6)(jax.random.PRNGKey(0), pts, pm, pv, vc, vm, True)
-  params = jax.tree_util.tree_map(
-      lambda q: q + 0.3 * jax.random.normal(jax.random.PRNGKey(2), q.shape), variables["params"])
-  stats = variables["batch_stats"]
-  if not train:  # non-trivial running statistics
-    stats = jax.tree_util.tree_map(lambda q: q + 0.5, stats)
+  shapes = jax.eval_shape(lambda *a: mod.init(jax.random.PRNGKey(0), *a, True), pts, pm, pv, vc, vm)
+  rng = np.random.default_rng(2)
+  rand = lambda lo, q: jnp.asarray(lo + 0.3 * rng.random(q.shape), jnp.float32)
+  params = jax.tree_util.tree_map(lambda q: rand(-0.15 if q.ndim == 2 else 0.8, q), shapes["params"])
+  stats = jax.tree_util.tree_map(lambda q: rand(0.2, q), shapes["batch_stats"])  # non-trivial stats
   fwd = jax.jit(lambda pr, bs, *a: mod.apply({"params": pr, "batch_stats": bs}, *a, train=train,
                                              mutable=["batch_stats"]))
   out, new_vars = fwd(params, stats, pts, pm, pv, vc, vm)
@@ -95,8 +94,8 @@ def test_vfe_matches_naive(train):
       if vm[i, s]:
         np.testing.assert_array_equal(co[i * 64 + s], [i, *vc[i, s]])
   if train:  # running mean moves by 1% towards the masked batch mean
-    np.testing.assert_allclose(np.asarray(new_vars["batch_stats"]["pfn1_norm"]["mean"]), 0.01 * s1[0],
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(new_vars["batch_stats"]["pfn1_norm"]["mean"]),
+                               0.99 * nps["pfn1_norm"]["mean"] + 0.01 * s1[0], rtol=1e-4, atol=1e-5)
 
 
 def test_vfe_bad_shapes_raise():

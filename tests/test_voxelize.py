@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from mambakd_jax.data.voxelize import grid_size, spatial_shape, voxelize
+from mambakd_jax.data.voxelize import grid_size, spatial_shape, voxelize, voxelize_jax
 
 
 def naive_voxelize(points, pcr, vs, max_voxels):
@@ -128,3 +128,31 @@ def test_real_nuscenes_frame():
     pytest.skip("nuScenes demo frame not available")
   pts = np.fromfile(files[0], np.float32).reshape(-1, 5)[::4]
   _check(pts, [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0], [0.3, 0.3, 0.25], 60000)
+
+
+@pytest.mark.parametrize("cap", [200, 25])
+def test_voxelize_jax_matches_numpy(cap):
+  import jax
+
+  rng = np.random.default_rng(3)
+  pts = rng.uniform(-2.4, 2.4, (300, 4)).astype(np.float32)
+  pts[:100, :3] = np.round(pts[:100, :3] * 2) / 2
+  pts[3, 1] = np.nan
+  pts[8, 3] = np.inf
+  pmask = np.ones(300, bool)
+  pmask[-10:] = False  # padded tail
+  f = jax.jit(voxelize_jax, static_argnums=(2, 3, 4))
+  got = f(pts, pmask, tuple(PCR), tuple(VS), cap)
+  slots, pv, members = naive_voxelize(pts[:-10], PCR, VS, cap)
+  n = len(slots)
+  gm, gc = np.asarray(got.mask), np.asarray(got.coords)
+  assert gm.sum() == n and gm[:n].all()
+  for key, slot in slots.items():
+    assert tuple(gc[slot]) == key
+    assert int(got.num_points[slot]) == len(members[slot])
+    np.testing.assert_allclose(np.asarray(got.mean[slot]), np.mean(members[slot], axis=0), rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(got.point_voxel)[:-10], np.where(pv < 0, -1, pv))
+  assert (np.asarray(got.point_voxel)[-10:] == -1).all()
+  assert int(got.num_dropped_nonfinite) == 2
+  assert int(got.num_dropped_capacity) == int(np.sum(pv == -2))
+  assert int(got.num_out_of_range) == int(np.sum(pv == -1)) - 2

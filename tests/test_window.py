@@ -2,6 +2,7 @@
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -97,6 +98,10 @@ def naive_layout(perm, coords, mask, batch, g):
   return flat2win, real, win2flat
 
 
+_sort = jax.jit(window.window_sort_order, static_argnums=(2, 3, 4, 5))
+_groups = jax.jit(window.make_groups, static_argnums=(3, 4, 5))
+
+
 @pytest.mark.parametrize("counts", [(3, 9), (0, 8), (4, 1), (13, 0), (5, 7)])
 def test_groups_match_naive(counts):
   rng = np.random.default_rng(sum(counts))
@@ -107,13 +112,13 @@ def test_groups_match_naive(counts):
     for cell in cells:
       z, r = divmod(int(cell), 36)
       rows.append([b, z, r // 6, r % 6])
-  npad = 3
+  npad = 16 - len(rows)  # fixed N = 16 rows: one compile for every case
   coords = np.array(rows + [[0, 0, 0, 0]] * npad, np.int32).reshape(-1, 4)
   mask = np.array([True] * len(rows) + [False] * npad)
   p = rng.permutation(len(coords))
   coords, mask = coords[p], mask[p]
-  perm = window.window_sort_order(coords, mask, (3, 6, 6), (3, 3, 3), "x", True)
-  lay = window.make_groups(coords, mask, perm, batch, g)
+  perm = _sort(coords, mask, (3, 6, 6), (3, 3, 3), "x", True)
+  lay = _groups(coords, mask, perm, batch, g, None)
   f2w, real, w2f = naive_layout(np.asarray(perm), coords, mask, batch, g)
   used = len(f2w)
   assert int(lay.num_used_groups) * g == used
@@ -127,9 +132,9 @@ def test_groups_match_naive(counts):
 
   feats = rng.normal(size=(len(coords), 3)).astype(np.float32)
   feats[~mask] = 0
-  grouped = window.gather_groups(jnp.asarray(feats), lay)
+  grouped = jax.jit(window.gather_groups)(jnp.asarray(feats), lay)
   assert grouped.shape == (window.default_num_groups(len(coords), g, batch), g, 3)
-  back = window.scatter_groups(grouped, lay, jnp.zeros_like(feats))
+  back = jax.jit(window.scatter_groups)(grouped, lay, jnp.zeros_like(feats))
   np.testing.assert_array_equal(np.asarray(back), feats)
 
 
@@ -142,10 +147,10 @@ def test_lion_layer_apply_writes_real_slots_only():
     pos = jnp.arange(x.shape[1], dtype=x.dtype)[None, :, None]
     return jnp.where(m[..., None], x * 10 + pos, -1.0)
 
-  out = np.asarray(window.lion_layer_apply(jnp.asarray(feats), coords, mask, (1, 4, 4), 2, (2, 2, 1),
-                                           4, "x", False, fn))
-  perm = window.window_sort_order(coords, mask, (1, 4, 4), (2, 2, 1), "x", False)
-  lay = window.make_groups(coords, mask, perm, 2, 4)
+  apply = jax.jit(lambda f, c, m: window.lion_layer_apply(f, c, m, (1, 4, 4), 2, (2, 2, 1), 4, "x", False, fn))
+  out = np.asarray(apply(jnp.asarray(feats), coords, mask))
+  perm = _sort(coords, mask, (1, 4, 4), (2, 2, 1), "x", False)
+  lay = _groups(coords, mask, perm, 2, 4, None)
   slot = np.asarray(lay.win2flat)
   want = np.where(mask[:, None], feats * 10 + (slot % 4)[:, None], 0)
   np.testing.assert_array_equal(out, want)

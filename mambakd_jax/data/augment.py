@@ -7,7 +7,7 @@ transformed consistently with the points (OpenPCDet's augmentor conventions).
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Sequence
 
 import numpy as np
 

@@ -20,6 +20,8 @@ import concurrent.futures as cf
 import hashlib
 import json
 import os
+import shutil
+import threading
 import warnings
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -65,7 +67,14 @@ def ensure_synthetic_root(data_cfg, workdir: str, progress: bool = True) -> Tupl
     if data_cfg.root and have is not None:
       raise ValueError(f"synthetic dataroot {root} was generated with {have}, but the config asks for "
                        f"{want}; point config.data.root elsewhere or delete it")
-    synthetic.generate_from_config(data_cfg, root, progress=progress)
+    # Generate next to the target and rename, so a concurrent or interrupted run never sees a
+    # half-written dataroot (table paths are relative to the dataroot).
+    tmp = f"{root}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    synthetic.generate_from_config(data_cfg, tmp, progress=progress)
+    if os.path.exists(root):
+      shutil.rmtree(root)
+    os.replace(tmp, root)
   with open(os.path.join(root, "splits.json")) as f:
     splits = json.load(f)
   if int(data_cfg.synthetic.val_scenes) > 0 and not splits.get("val"):
@@ -116,6 +125,8 @@ class Dataset:
       self.sampler = aug.GTSampler(db, dict(a.sample_groups), self.class_names,
                                    int(a.min_points_in_gt))
     self.stats = collections.Counter()
+    self._pool: Optional[cf.ThreadPoolExecutor] = None   # per-sample threads of get_batch
+    self._lock = threading.Lock()
 
   # ---- samples ---------------------------------------------------------------------------
   def __len__(self) -> int:
@@ -134,8 +145,9 @@ class Dataset:
     return pts, boxes.astype(np.float32), labels
 
   def _gt_database(self, progress: bool) -> Dict[str, Dict[str, np.ndarray]]:
+    meta = _synthetic_meta(self.cfg.synthetic) if self.cfg.name == "synthetic" else {}
     key = hashlib.md5(json.dumps([self.tokens, self.max_sweeps, self.class_names, self.dataroot,
-                                  self.cfg.name]).encode()).hexdigest()[:12]
+                                  self.cfg.name, meta]).encode()).hexdigest()[:12]
     path = os.path.join(self.workdir, "cache", f"gtdb_{self.split}_{key}.npz")
     if os.path.isfile(path):
       return gtdb.load_gt_database(path)
@@ -229,7 +241,15 @@ class Dataset:
     """Stacks samples `indices` of `epoch` -> a batch dict per data/batch.py. `rng` is unused
     (per-sample generators come from (seed, epoch, index)); accepted for the contract."""
     del rng
-    items = [self.get_item(int(i), epoch) for i in indices]
+    idx = [int(i) for i in indices]
+    workers = int(self.cfg.num_workers)
+    if workers > 1 and len(idx) > 1:
+      with self._lock:
+        if self._pool is None:
+          self._pool = cf.ThreadPoolExecutor(workers, thread_name_prefix="mambakd-sample")
+      items = list(self._pool.map(lambda i: self.get_item(i, epoch), idx))
+    else:
+      items = [self.get_item(i, epoch) for i in idx]
     return {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
 
   # ---- iteration -------------------------------------------------------------------------
@@ -335,7 +355,8 @@ class BatchIterator:
       items = [self.ds.get_item(int(i), 0, augment=False) for i in idx]
       batch = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
     else:
-      batch = self.ds.get_batch(idx, epoch)
+      items = [self.ds.get_item(int(i), epoch) for i in idx]
+      batch = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
     return batch, marked
 
   def _fill(self) -> None:

@@ -174,3 +174,64 @@ def voxelize(points: np.ndarray, point_cloud_range: Sequence[float], voxel_size:
   for f in range(num_f):
     mean[:n_vox, f] = np.bincount(kept_slot, weights=kp[:, f], minlength=n_vox)[:n_vox] / cnt
   return VoxelizationResult(coords, mask, num_points, point_voxel, mean, num_nonfinite, num_cap, num_out)
+
+
+def voxelize_jax(points, point_mask, point_cloud_range: Sequence[float], voxel_size: Sequence[float],
+                 max_voxels: int) -> VoxelizationResult:
+  """Jittable twin of `voxelize` (same conventions and capacity policy) for on-device use.
+
+  Args:
+    points: (P, F) float array; point_mask: (P,) bool or None (all points real).
+    point_cloud_range, voxel_size, max_voxels: static, as in `voxelize`.
+  Returns:
+    A `VoxelizationResult` of jax arrays (the three counters are int32 scalars).
+  """
+  import jax
+  import jax.numpy as jnp
+
+  if points.ndim != 2 or points.shape[1] < 3:
+    raise ValueError(f"points must be (P, F>=3), got shape {points.shape}")
+  if not jnp.issubdtype(points.dtype, jnp.floating):
+    raise ValueError(f"points must be a float array, got dtype {points.dtype}")
+  if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
+    raise ValueError(f"max_voxels must be a positive int, got {max_voxels!r}")
+  gx, gy, gz = grid_size(point_cloud_range, voxel_size)
+  space = gx * gy * gz
+  if space >= np.iinfo(np.int32).max:
+    raise ValueError(f"grid of {space} cells overflows int32 keys")
+  num_p, num_f = points.shape
+  v = int(max_voxels)
+  pts = points.astype(jnp.float32)
+  pm = jnp.ones((num_p,), bool) if point_mask is None else jnp.asarray(point_mask, bool)
+  finite = jnp.all(jnp.isfinite(pts), axis=1) & pm
+  lo = jnp.asarray(point_cloud_range[:3], jnp.float32)
+  vs = jnp.asarray(voxel_size, jnp.float32)
+  idx_f = jnp.floor((jnp.where(finite[:, None], pts[:, :3], 0.0) - lo) / vs)
+  inside = finite & jnp.all((idx_f >= 0) & (idx_f < jnp.asarray([gx, gy, gz], jnp.float32)), axis=1)
+  idx = jnp.where(inside[:, None], idx_f, 0).astype(jnp.int32)
+  key = jnp.where(inside, (idx[:, 2] * gy + idx[:, 1]) * gx + idx[:, 0], space)
+  iota = jnp.arange(num_p, dtype=jnp.int32)
+  skey, sidx = jax.lax.sort((key, iota), num_keys=2)
+  valid_s = skey < space
+  is_first = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & valid_s
+  run = jnp.cumsum(is_first.astype(jnp.int32)) - 1               # run (distinct voxel) id
+  # First point index of each run; runs ranked by it = order of first appearance.
+  run_first = jnp.full((num_p,), num_p, jnp.int32).at[jnp.where(is_first, run, num_p)].set(sidx, mode="drop")
+  _, run_order = jax.lax.sort((run_first, iota), num_keys=2)
+  run_rank = jnp.zeros((num_p,), jnp.int32).at[run_order].set(iota)
+  slot_s = jnp.where(valid_s, run_rank[jnp.maximum(run, 0)], v)
+  keep_s = slot_s < v
+  point_voxel = jnp.full((num_p,), -1, jnp.int32).at[sidx].set(jnp.where(keep_s, slot_s, -1))
+  dest = jnp.where(is_first & keep_s, slot_s, v)
+  vkey = jnp.zeros((v,), jnp.int32).at[dest].set(skey, mode="drop")
+  vmask = jnp.zeros((v,), bool).at[dest].set(True, mode="drop")
+  coords = jnp.stack([vkey // (gy * gx), (vkey // gx) % gy, vkey % gx], axis=1)
+  coords = jnp.where(vmask[:, None], coords, 0).astype(jnp.int32)
+  seg = jnp.where(point_voxel >= 0, point_voxel, v)
+  cnt = jax.ops.segment_sum(jnp.ones((num_p,), jnp.int32), seg, num_segments=v + 1)[:v]
+  ssum = jax.ops.segment_sum(jnp.where(point_voxel[:, None] >= 0, pts, 0.0), seg, num_segments=v + 1)[:v]
+  mean = ssum / jnp.maximum(cnt, 1)[:, None].astype(jnp.float32)
+  num_nonfinite = jnp.sum((pm & ~finite).astype(jnp.int32))
+  num_out = jnp.sum((finite & ~inside).astype(jnp.int32))
+  num_cap = jnp.sum((valid_s & ~keep_s).astype(jnp.int32))
+  return VoxelizationResult(coords, vmask, cnt, point_voxel, mean, num_nonfinite, num_cap, num_out)

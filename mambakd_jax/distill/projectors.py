@@ -112,8 +112,13 @@ class MambaProjector(nn.Module):
     return voxels.with_features(nn.Dense(self.out_dim, name="out_proj")(x))
 
 
-def make_projector(kind: str, out_dim: int, model_config=None) -> nn.Module:
-  """Builds phi by name (config.distill.projector); windows/groups follow the backbone's output stage."""
+def make_projector(kind: str, out_dim: int, model_config=None, feature_source: str = "final") -> nn.Module:
+  """Builds phi by name (config.distill.projector).
+
+  Windows / group size of the sequence projectors follow the distilled backbone level: the output stage
+  (`out_window`, `out_group_size`) for "final", block i's (`window_shapes[i]`, `group_sizes[i]`) for
+  "block<i>".
+  """
   if kind not in PROJECTORS:
     raise ValueError(f"unknown projector {kind!r}; choose one of {PROJECTORS}")
   if out_dim < 1:
@@ -121,7 +126,12 @@ def make_projector(kind: str, out_dim: int, model_config=None) -> nn.Module:
   kw = {}
   if model_config is not None and kind in ("mamba", "transformer"):
     b = model_config.backbone3d
-    kw = dict(window_shape=tuple(int(v) for v in b.out_window), group_size=int(b.out_group_size))
+    window, group = b.out_window, b.out_group_size
+    if feature_source.startswith("block") and feature_source[5:].isdigit():
+      i = int(feature_source[5:])
+      if i < len(b.window_shapes):
+        window, group = b.window_shapes[i], b.group_sizes[i]
+    kw = dict(window_shape=tuple(int(v) for v in window), group_size=int(group))
     if kind == "mamba":
       kw.update(d_state=int(b.d_state), d_conv=int(b.d_conv), expand=int(b.expand),
                 scan_method=str(b.scan_method))

@@ -83,7 +83,8 @@ class DynamicVoxelVFE(nn.Module):
     feat = jnp.concatenate([pts, f_cluster, f_center], axis=-1)
     feat = jnp.where(vflat[:, None], feat, 0)
 
-    h = nn.Dense(self.num_filters[0] // 2, use_bias=False, name="pfn1_linear")(feat)
+    init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")  # torch Linear default
+    h = nn.Dense(self.num_filters[0] // 2, use_bias=False, kernel_init=init, name="pfn1_linear")(feat)
     h = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, epsilon=self.bn_eps,
                      name="pfn1_norm")(h, mask=vflat[:, None])
     h = jax.nn.relu(h)
@@ -91,7 +92,7 @@ class DynamicVoxelVFE(nn.Module):
     hmax = _segment_max0(h, seg, nv)
     h = jnp.concatenate([h, hmax[segc]], axis=-1)
     h = jnp.where(vflat[:, None], h, 0)
-    h = nn.Dense(self.num_filters[1], use_bias=False, name="pfn2_linear")(h)
+    h = nn.Dense(self.num_filters[1], use_bias=False, kernel_init=init, name="pfn2_linear")(h)
     h = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, epsilon=self.bn_eps,
                      name="pfn2_norm")(h, mask=vflat[:, None])
     h = jax.nn.relu(h)

@@ -174,7 +174,8 @@ class PatchMerging3D(nn.Module):
     c = voxels.num_channels
     if c != self.dim:
       raise ValueError(f"PatchMerging3D(dim={self.dim}) got features with {c} channels")
-    kernel = self.param("subm_kernel", nn.initializers.variance_scaling(1.0, "fan_in", "truncated_normal",
+    # U(+-1/sqrt(27 C)): torch / spconv's default kaiming_uniform(a=sqrt(5)).
+    kernel = self.param("subm_kernel", nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform",
                                                                         in_axis=(0, 1, 2, 3), out_axis=4),
                         (3, 3, 3, c, c))
     x = subm_conv3d(voxels.features, voxels.coords, voxels.mask, kernel, voxels.spatial_shape,

@@ -21,15 +21,18 @@ Methods:
                 steps, the state carried across chunks by an outer `lax.scan`; each chunk is
                 rematerialised under autodiff, so memory stays O(batch*chunk*d_inner*d_state).
                 The right form for GPU/TPU.
-  "fused"       CPU variant: `lax.scan` with the discretisation fused into the step, the state
-                laid out (batch, d_state, d_inner) so the minor axis is the wide, contiguous one,
-                the readout C_t.h_t a batched dot, and chunk-level rematerialisation (the
-                backward pass stores one state per `_FUSED_CHUNK` steps, never B*L*D*N).
+  "fused"       CPU variant: one flat `lax.scan` with the discretisation fused into the step, the
+                state laid out (batch, d_state, d_inner) so the minor axis is the wide,
+                contiguous one, and the readout C_t.h_t a batched dot. Its reverse-mode
+                gradient is a custom VJP (hand-written adjoint recurrence) that stores one
+                state per `_FUSED_CHUNK` steps and recomputes the rest, never B*L*D*N.
+                Forward-mode (jvp) is not defined for it; use "sequential" for that.
   "auto"        "fused" on CPU, "associative" on GPU/TPU.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Optional
 
 import jax
@@ -131,26 +134,114 @@ def _scan_sequential(u, dt, A, B, C, reverse):
   return jnp.swapaxes(ys, 0, 1)
 
 
-def _scan_fused(u, dt, A, B, C, reverse, chunk=_FUSED_CHUNK):
-  """CPU-tuned recurrence: state (b, n, d), remat per chunk. Same shapes as `_scan_sequential`."""
-  b, length, d = u.shape
-  n = A.shape[1]
-  chunk = min(chunk, length)
-  a_t = A.T  # (n, d)
-
+def _fused_step(a_t):
+  """One fused recurrence step on a (b, n, d) state; returns (h_t, y_t)."""
   def step(h, inputs):
     u_t, dt_t, b_t, c_t = inputs  # (b, d), (b, d), (b, n), (b, n)
     h = jnp.exp(dt_t[:, None, :] * a_t) * h + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
     return h, jnp.einsum("bnd,bn->bd", h, c_t)
+  return step
 
-  @jax.checkpoint
+
+def _time_major(*xs):
+  return tuple(jnp.swapaxes(x, 0, 1) for x in xs)
+
+
+def _fused_primal(u, dt, A, B, C, reverse):
+  """Flat lax.scan, state (b, n, d). u, dt (b, L, d); B, C (b, L, n); A (d, n) -> (b, L, d)."""
+  b, _, d = u.shape
+  h0 = jnp.zeros((b, A.shape[1], d), u.dtype)
+  _, ys = jax.lax.scan(_fused_step(A.T), h0, _time_major(u, dt, B, C), reverse=reverse)
+  return jnp.swapaxes(ys, 0, 1)
+
+
+def _fused_fwd(u, dt, A, B, C, reverse, chunk):
+  """Forward under autodiff: same y, plus the state entering each chunk (nc, b, n, d)."""
+  b, length, d = u.shape
+  step = _fused_step(A.T)
+
   def chunk_fn(h, inputs):
-    return jax.lax.scan(step, h, inputs, reverse=reverse)
+    h_out, ys = jax.lax.scan(step, h, inputs, reverse=reverse)
+    return h_out, (ys, h)
 
   xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C))
-  h0 = jnp.zeros((b, n, d), u.dtype)
-  _, ys = jax.lax.scan(chunk_fn, h0, xs, reverse=reverse)
-  return _from_chunks(ys, length)
+  h0 = jnp.zeros((b, A.shape[1], d), u.dtype)
+  _, (ys, h_in) = jax.lax.scan(chunk_fn, h0, xs, reverse=reverse)
+  return _from_chunks(ys, length), h_in
+
+
+def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
+  """Hand-written adjoint of the recurrence, chunk by chunk against the recurrence order.
+
+  Per step (recurrence order): h_t = a_t h_prev + dt_t u_t B_t, a_t = exp(dt_t A), y_t = C_t.h_t.
+  With G_t = dL/dh_t = C_t (x) dy_t + a_next G_next:
+    dC_t = sum_d dy h_t;   q = G_t a_t h_prev;   ddt_t = sum_n q A + u_t sum_n G_t B_t;
+    du_t = dt_t sum_n G_t B_t;   dB_t = sum_d G_t dt_t u_t;   dA = sum_{b,t} q dt_t.
+  The states of a chunk are recomputed from the saved state entering it.
+  """
+  b, length, d = u.shape
+  n = A.shape[1]
+  a_t = A.T
+  step = _fused_step(a_t)
+
+  def prev_states(h, inputs):  # recompute: emit the state *before* each step
+    h_new, _ = step(h, inputs)
+    return h_new, h
+
+  def adjoint_step(carry, inputs):
+    g, da_acc = carry
+    u_t, dt_t, b_t, c_t, dy_t, h_prev = inputs
+    decay = jnp.exp(dt_t[:, None, :] * a_t)
+    h_t = decay * h_prev + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
+    g = g + c_t[:, :, None] * dy_t[:, None, :]
+    dc_t = jnp.einsum("bnd,bd->bn", h_t, dy_t)
+    q = g * h_prev * decay
+    gb = jnp.einsum("bnd,bn->bd", g, b_t)
+    ddt_t = jnp.einsum("bnd,nd->bd", q, a_t) + u_t * gb
+    du_t = dt_t * gb
+    db_t = jnp.einsum("bnd,bd->bn", g, dt_t * u_t)
+    da_acc = da_acc + jnp.einsum("bnd,bd->nd", q, dt_t)
+    return (decay * g, da_acc), (du_t, ddt_t, db_t, dc_t)
+
+  def chunk_bwd(carry, inputs):
+    u_c, dt_c, b_c, c_c, dy_c, h0 = inputs
+    _, hp = jax.lax.scan(prev_states, h0, (u_c, dt_c, b_c, c_c), reverse=reverse)
+    return jax.lax.scan(adjoint_step, carry, (u_c, dt_c, b_c, c_c, dy_c, hp),
+                        reverse=not reverse)
+
+  xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C, dy))
+  carry0 = (jnp.zeros((b, n, d), u.dtype), jnp.zeros((n, d), u.dtype))
+  (_, da), grads = jax.lax.scan(chunk_bwd, carry0, xs + (h_in,), reverse=not reverse)
+  du, ddt, db, dc = (_from_chunks(g, length) for g in grads)
+  return du, ddt, da.T, db, dc
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _fused_core(u, dt, A, B, C, reverse, chunk):
+  return _fused_primal(u, dt, A, B, C, reverse)
+
+
+def _fused_core_fwd(u, dt, A, B, C, reverse, chunk):
+  y, h_in = _fused_fwd(u, dt, A, B, C, reverse, chunk)
+  return y, (u, dt, A, B, C, h_in)
+
+
+def _fused_core_bwd(reverse, chunk, res, dy):
+  u, dt, A, B, C, h_in = res
+  return _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk)
+
+
+_fused_core.defvjp(_fused_core_fwd, _fused_core_bwd)
+
+
+def _scan_fused(u, dt, A, B, C, reverse, chunk=_FUSED_CHUNK):
+  """CPU-tuned recurrence. Same shapes as `_scan_sequential`.
+
+  Forward: one flat `lax.scan` with the (b, n, d) state. Reverse mode uses a custom VJP: the
+  forward keeps only the state entering each chunk of `chunk` steps, the backward recomputes a
+  chunk's states and runs the hand-written adjoint recurrence (memory O(b*(L/chunk + chunk)*d*n)).
+  """
+  return _fused_core(u, dt, A, B, C, reverse, min(chunk, u.shape[1]))
 
 
 def _combine(left, right):

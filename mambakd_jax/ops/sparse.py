@@ -124,6 +124,8 @@ def neighbor_table(coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[i
   mask = jnp.asarray(mask, bool)
   c = jnp.asarray(coords, jnp.int32)
   n = c.shape[0]
+  if n == 0:
+    raise ValueError("neighbor_table needs at least one row (padded arrays have N >= 1)")
   key = jnp.where(mask, linear_key(c, spatial_shape), space)
   order = jnp.argsort(key).astype(jnp.int32)
   skey = key[order]

@@ -109,6 +109,8 @@ def make_groups(coords: jax.Array, mask: jax.Array, perm: jax.Array, batch_size:
   """
   _check_coords(coords, mask)
   n = coords.shape[0]
+  if n == 0:
+    raise ValueError("make_groups needs at least one row (padded arrays have N >= 1)")
   g_ = int(group_size)
   if g_ < 1:
     raise ValueError(f"group_size must be >= 1, got {group_size}")

@@ -67,18 +67,20 @@ class Checkpointer:
   def restore(self, target: Any) -> Optional[Tuple[int, Any, Dict[str, Any]]]:
     """Restores the newest good checkpoint into the structure (and shardings) of `target`.
 
+    `target=None` restores plain nested dicts of arrays (no structure needed, e.g. for export).
+
     Returns (step, state, meta), or None when there is no checkpoint at all. Raises RuntimeError when
     checkpoints exist but none of them restores.
     """
     steps = sorted(self._mgr.all_steps(), reverse=True)
     if not steps:
       return None
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    abstract = None if target is None else jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
     errors = []
     for step in steps:
       try:
-        r = self._mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()))
+        state_arg = ocp.args.StandardRestore() if abstract is None else ocp.args.StandardRestore(abstract)
+        r = self._mgr.restore(step, args=ocp.args.Composite(state=state_arg, meta=ocp.args.JsonRestore()))
         return step, r["state"], dict(r["meta"])
       except Exception as e:  # orbax raises ValueError / KeyError / OSError depending on the damage.
         msg = f"checkpoint step {step} in {self.directory} failed to restore ({type(e).__name__}: {e}); " \

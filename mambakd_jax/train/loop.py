@@ -10,6 +10,7 @@ with the same parameters as an uninterrupted one.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import dataclasses
 import math
 import os
@@ -138,9 +139,7 @@ class StepSampler:
   def batch(self, step: int) -> Tuple[int, Dict[str, np.ndarray]]:
     epoch, idx = self.indices(step)
     rng = np.random.default_rng([self.seed, epoch, int(step)])
-    b = self.dataset.get_batch(idx, epoch, rng)
-    self.next_step = int(step) + 1
-    return epoch, b
+    return epoch, self.dataset.get_batch(idx, epoch, rng)
 
   def get_state(self) -> Dict[str, int]:
     return {"next_step": self.next_step, "seed": self.seed, "steps_per_epoch": self.steps_per_epoch,
@@ -163,13 +162,16 @@ class LoopResult:
   last_metrics: Dict[str, float]
 
 
-def run_loop(*, workdir: str, train_config, state: TrainState, step_fn: Callable, sampler: StepSampler,
+def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn: Callable, sampler: StepSampler,
              total_steps: int, mesh=None, step_args: Sequence[Any] = (), eval_fn: Optional[Callable] = None,
-             desc: str = "train", stop_after: Optional[int] = None, progress: bool = True) -> LoopResult:
+             desc: str = "train", stop_after: Optional[int] = None, progress: bool = True,
+             make_state: Optional[Callable[[], TrainState]] = None) -> LoopResult:
   """Runs (or resumes) training to `total_steps`.
 
   Args:
     workdir: checkpoints in `<workdir>/checkpoints`, metrics.jsonl + tb/ in workdir, val curve PNG.
+    state: the initial state; or None with `make_state` (then a resumed run only traces `make_state`
+      abstractly, skipping the initialisation compile, and calls it only when there is no checkpoint).
     step_fn: jitted `(state, *step_args, batch) -> (state, metrics)`.
     sampler: the StepSampler (its position is checkpointed).
     eval_fn: `state -> {"mAP": ..., "NDS": ...}` called every `eval_every_epochs` epochs and at the end.
@@ -180,17 +182,28 @@ def run_loop(*, workdir: str, train_config, state: TrainState, step_fn: Callable
   t = train_config
   os.makedirs(workdir, exist_ok=True)
   mesh = mesh or sharding.make_mesh(tuple(t.mesh_axes))
-  state = sharding.replicate(state, mesh)
+  if state is None and make_state is None:
+    raise ValueError("run_loop needs `state` or `make_state`")
   step_args = tuple(sharding.replicate(a, mesh) for a in step_args)
   ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), every_steps=int(t.ckpt_every_steps),
                       keep=max(2, int(t.keep_checkpoints)))
   history: List[Dict[str, float]] = []
   resumed = None
-  restored = ckpt.restore(state)
+  restored = None
+  if ckpt.all_steps():
+    template = state if state is not None else jax.eval_shape(make_state)
+    try:
+      restored = ckpt.restore(template)
+    except RuntimeError as e:   # every checkpoint is damaged: start over, loudly
+      import warnings
+      warnings.warn(f"{e}; training {desc} from scratch")
   if restored is not None:
     resumed, state, meta = restored
     sampler.set_state(meta["data_iter"])
     history = list(meta.get("history", []))
+  elif state is None:
+    state = make_state()
+  state = sharding.replicate(state, mesh)
   start = sampler.next_step if restored is not None else 0
   logger = tlog.MetricLogger(workdir)
   spe = sampler.steps_per_epoch
@@ -206,12 +219,17 @@ def run_loop(*, workdir: str, train_config, state: TrainState, step_fn: Callable
   curve = os.path.join(workdir, "val_curve.png")
 
   def meta_for(next_step: int) -> Dict[str, Any]:
+    sampler.next_step = next_step
     return {"data_iter": sampler.get_state(), "epoch": next_step // spe, "history": history,
             "total_steps": total_steps}
 
+  # The batch of step s + 1 is loaded on a host thread while step s runs (batches depend on s only).
+  pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch")
+  pending = pool.submit(sampler.batch, start) if start < total_steps else None
   try:
     for step in range(start, total_steps):
-      epoch, host_batch = sampler.batch(step)
+      epoch, host_batch = pending.result()
+      pending = pool.submit(sampler.batch, step + 1) if step + 1 < total_steps else None
       batch = sharding.shard_batch(host_batch, mesh)
       state, metrics = step_fn(state, *step_args, batch)
       vals = tlog.scalars(jax.device_get(metrics))
@@ -245,6 +263,9 @@ def run_loop(*, workdir: str, train_config, state: TrainState, step_fn: Callable
       if stop_after is not None and steps_run >= stop_after:
         break
   finally:
+    if pending is not None:
+      pending.cancel()
+    pool.shutdown(wait=True)
     bar.close()
     ckpt.close()
     logger.close()

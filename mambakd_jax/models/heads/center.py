@@ -75,6 +75,7 @@ class CenterHead(nn.Module):
     if bev.ndim != 4:
       raise ValueError(f"CenterHead expects bev (B, H, W, C), got shape {bev.shape}")
     b, h, w, _ = bev.shape
+    tg.check_grid((h, w), self.point_cloud_range, self.voxel_size, self.feature_map_stride, "CenterHead")
     k_cls, c, q_num = self.num_classes, self.shared_conv_channel, self.max_detections
     if q_num > h * w * k_cls:
       raise ValueError(f"max_detections={q_num} exceeds H*W*K={h * w * k_cls}")

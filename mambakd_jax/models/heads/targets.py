@@ -79,6 +79,17 @@ def grid_params(point_cloud_range: Sequence[float], voxel_size: Sequence[float],
           float(voxel_size[0]) * stride, float(voxel_size[1]) * stride)
 
 
+def check_grid(grid_hw: Tuple[int, int], point_cloud_range: Sequence[float], voxel_size: Sequence[float],
+               stride: float, who: str) -> None:
+  """Raises ValueError if the BEV map (H, W) does not tile point_cloud_range at voxel_size * stride."""
+  h, w = grid_hw
+  ew = int(round((point_cloud_range[3] - point_cloud_range[0]) / (voxel_size[0] * stride)))
+  eh = int(round((point_cloud_range[4] - point_cloud_range[1]) / (voxel_size[1] * stride)))
+  if (h, w) != (eh, ew):
+    raise ValueError(f"{who}: BEV map is {h}x{w} (H x W) but point_cloud_range / (voxel_size * "
+                     f"feature_map_stride={stride}) gives {eh}x{ew}; the head's geometry does not match its input")
+
+
 def encode_boxes(boxes: jax.Array, point_cloud_range: Sequence[float], voxel_size: Sequence[float],
                  stride: float) -> jax.Array:
   """Metric boxes (..., 9) -> 10-d codes (..., 10) (see module docstring)."""

@@ -160,6 +160,7 @@ class TransFusionHead(nn.Module):
     if bev.ndim != 4:
       raise ValueError(f"TransFusionHead expects bev (B, H, W, C), got shape {bev.shape}")
     b, h, w, _ = bev.shape
+    tg.check_grid((h, w), self.point_cloud_range, self.voxel_size, self.feature_map_stride, "TransFusionHead")
     k_cls, q_num, c = self.num_classes, self.num_proposals, self.hidden_channel
     if q_num > h * w * k_cls:
       raise ValueError(f"num_proposals={q_num} exceeds H*W*K={h * w * k_cls}")

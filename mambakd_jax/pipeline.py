@@ -1,0 +1,349 @@
+"""The whole-paper pipeline (`python -m mambakd_jax.main --config configs/student_h.py`, mode `run`).
+
+Stages, each resumable (checkpoints + cached results in the workdir):
+  1. data: the synthetic nuScenes-format world is generated once into `<workdir>/data`
+     (or config.data.root is used);
+  2. teacher: trained in `<workdir>/teacher` (or loaded from config.teacher.ckpt);
+  3. student without KD (config.run.student_without_kd) in `<workdir>/student`;
+  4. student + KD (config.distill.method, default "ours": box-aware Mamba feature KD + head KD)
+     in `<workdir>/student_kd`;
+  5. evaluation of every model with the nuScenes metrics (numpy re-implementation of the devkit) on
+     the validation split, batch-1 latency / params of teacher and student, CPR;
+  6. a final table on stderr and one JSON line on stdout (also `<workdir>/results.json`).
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import os
+import sys
+import time
+import warnings
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from mambakd_jax.train import loop, sharding
+from mambakd_jax.train.checkpoint import Checkpointer
+
+REPO_CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+
+
+def _log(msg: str) -> None:
+  print(f"[mambakd] {msg}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------ configs
+
+def load_config_file(name_or_path: str, arg: Optional[str] = None) -> ml_collections.ConfigDict:
+  """`configs/<name>.py` (or a path) -> get_config(arg)."""
+  path = name_or_path if name_or_path.endswith(".py") else os.path.join(REPO_CONFIGS, f"{name_or_path}.py")
+  if not os.path.isfile(path):
+    raise ValueError(f"config file {path} not found (config.teacher.config={name_or_path!r})")
+  spec = importlib.util.spec_from_file_location(f"_mambakd_cfg_{os.path.basename(path)[:-3]}", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config(arg)
+
+
+def teacher_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """The teacher's config: its model section from configs/<config.teacher.config>.py at the same scale,
+  everything else (data, train, eval, overrides) from `config`."""
+  t = copy.deepcopy(config)
+  src = load_config_file(str(config.teacher.config), str(config.scale))
+  with t.unlocked():
+    t.model = copy.deepcopy(src.model)
+    t.name = str(src.name)
+  return t
+
+
+def save_config(config: ml_collections.ConfigDict, workdir: str) -> None:
+  os.makedirs(workdir, exist_ok=True)
+  with open(os.path.join(workdir, "config.json"), "w") as f:
+    f.write(config.to_json_best_effort(indent=2))
+
+
+# ------------------------------------------------------------------------------------------ data
+
+def datasets(config, workdir: str):
+  """(train Dataset, val Dataset). The synthetic set is generated into <workdir>/data once."""
+  from mambakd_jax.data.pipeline import make_dataset
+  train = make_dataset(config, str(config.data.train_split), True, workdir)
+  val = make_dataset(config, str(config.data.val_split), False, workdir)
+  return train, val
+
+
+def example_batch(ds) -> Dict[str, np.ndarray]:
+  return ds.get_batch([0], 0)
+
+
+# ------------------------------------------------------------------------------------------ eval
+
+def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optional[int] = None
+             ) -> Dict[str, Any]:
+  """nuScenes metrics (mAP, NDS, per-class AP) of `variables` on `val_ds` (eval mode, batch 1)."""
+  from mambakd_jax.eval import export as ev_export
+  from mambakd_jax.eval import nuscenes_metrics as nm
+  fwd = jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))
+  dets = {}
+  n = 0
+  for batch, tokens in val_ds.eval_iterator(1):
+    d = jax.device_get(fwd(variables, batch))
+    for t, row in ev_export.from_batch(tokens, d.boxes, d.scores, d.labels, d.mask).items():
+      if t:
+        dets[t] = row
+    n += 1
+    if max_samples is not None and n >= max_samples:
+      break
+  names = list(config.data.class_names)
+  root, version = val_ds.dataroot, val_ds.version
+  if config.data.name == "custom":
+    raise ValueError("the run pipeline evaluates nuScenes-format data; use --mode eval for custom data")
+  transforms = ev_export.transforms_from_dataroot(root, version)
+  sub = ev_export.detections_to_submission(dets, names, transforms, sample_tokens=list(dets))
+  summary = nm.evaluate_nuscenes(root, version, str(config.data.val_split), sub)
+  return {"mAP": float(summary["mean_ap"]), "NDS": float(summary["nd_score"]),
+          "per_class_ap": {k: float(v) for k, v in summary["mean_dist_aps"].items()},
+          "tp_errors": {k: float(v) for k, v in summary["tp_errors"].items()},
+          "num_samples": len(dets)}
+
+
+def variables_of(state) -> Dict[str, Any]:
+  """Detector variables from a train state (distilled states keep them under params['detector'])."""
+  params = state.params
+  if isinstance(params, Mapping) and "detector" in params:
+    params = params["detector"]
+  v = {"params": params}
+  if state.batch_stats:
+    v["batch_stats"] = state.batch_stats
+  return v
+
+
+def restore_variables(ckpt_dir: str) -> Tuple[int, Dict[str, Any]]:
+  """Detector variables of the newest good checkpoint in `ckpt_dir` (a workdir or its checkpoints/)."""
+  d = ckpt_dir if os.path.basename(os.path.normpath(ckpt_dir)) == "checkpoints" else os.path.join(ckpt_dir, "checkpoints")
+  if not os.path.isdir(d):
+    raise ValueError(f"no checkpoints directory at {d}")
+  ck = Checkpointer(d, async_save=False)
+  try:
+    r = ck.restore(None)
+  finally:
+    ck.close()
+  if r is None:
+    raise ValueError(f"{d} holds no checkpoint")
+  step, st, _ = r
+  params = st["params"]
+  if isinstance(params, Mapping) and "detector" in params:
+    params = params["detector"]
+  v = {"params": params}
+  if st.get("batch_stats"):
+    v["batch_stats"] = st["batch_stats"]
+  return step, v
+
+
+# ------------------------------------------------------------------------------------------ stages
+
+def _sampler(config, train_ds) -> loop.StepSampler:
+  return loop.StepSampler(train_ds, int(config.train.batch_size), seed=int(config.train.seed))
+
+
+def train_detector(config, workdir: str, train_ds, val_ds, desc: str = "train",
+                   init_variables: Optional[Mapping[str, Any]] = None) -> Tuple[Dict[str, Any], loop.LoopResult]:
+  """Trains one detector (teacher, or student without KD) in `workdir`; resumes if checkpoints exist."""
+  save_config(config, workdir)
+  fns = loop.detector_fns(config)
+  sampler = _sampler(config, train_ds)
+  total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
+  rng = jax.random.PRNGKey(int(config.train.seed))
+  p_rng, s_rng = jax.random.split(rng)
+  ex = example_batch(train_ds)
+
+  def make_state():
+    variables = init_variables or fns.init(p_rng, ex)
+    return loop.create_state(config.train, variables, total, s_rng)
+
+  mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
+  sharding.check_batch_divisible(int(config.train.batch_size), mesh)
+  step = sharding.jit_data_parallel(loop.make_train_step(fns, loop.lr_schedule(config.train, total)), mesh)
+  eval_fn = _eval_fn(config, fns, val_ds, workdir, desc)
+  res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
+                      step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, eval_fn=eval_fn, desc=desc)
+  return variables_of(res.state), res
+
+
+def _eval_limit(config) -> Optional[int]:
+  n = int(config.eval.max_samples) if "max_samples" in config.eval else 0
+  return n if n > 0 else None
+
+
+def _write_eval(workdir: str, key: str, metrics: Mapping[str, Any]) -> None:
+  os.makedirs(workdir, exist_ok=True)
+  tmp = os.path.join(workdir, "eval.json.tmp")
+  with open(tmp, "w") as f:
+    json.dump({"key": key, "metrics": metrics}, f, indent=2)
+  os.replace(tmp, os.path.join(workdir, "eval.json"))
+
+
+def _eval_fn(config, fns, val_ds, workdir: str, tag: str) -> Optional[Callable]:
+  """Periodic validation inside the loop; the result of the last one is cached for the final table."""
+  if config.data.name == "custom":
+    return None
+
+  def fn(state):
+    m = evaluate(config, fns, jax.device_get(variables_of(state)), val_ds, _eval_limit(config))
+    _write_eval(workdir, f"{tag}@{int(jax.device_get(state.step))}", m)
+    return m
+  return fn
+
+
+def distill_student(config, t_config, teacher_variables, workdir: str, train_ds, val_ds
+                    ) -> Tuple[Dict[str, Any], loop.LoopResult]:
+  """Distils the student of `config` from the teacher (config.distill.method) in `workdir`."""
+  from mambakd_jax.distill import projectors
+  from mambakd_jax.distill import step as kd_step
+  save_config(config, workdir)
+  method = str(config.distill.method)
+  s_fns, t_fns = loop.detector_fns(config), loop.detector_fns(t_config)
+  sampler = _sampler(config, train_ds)
+  total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
+  rng = jax.random.PRNGKey(int(config.train.seed) + 1)
+  p_rng, k_rng, s_rng = jax.random.split(rng, 3)
+  ex = example_batch(train_ds)
+  lr_fn = loop.lr_schedule(config.train, total)
+  if method == "none":
+    return train_detector(config, workdir, train_ds, val_ds, desc="student")
+  if method == "ours":
+    spec = kd_step.DistillSpec.from_config(config)
+    t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
+    width = kd_step.select_level(t_shape, spec.feature_source).num_channels
+    proj = projectors.make_projector(str(config.distill.projector), width, config.model, spec.feature_source)
+
+    def make_state():
+      s_vars = s_fns.init(p_rng, ex)
+      p_params = jax.jit(lambda v, b, r: kd_step.init_projector(proj, s_fns.apply, v, b, r,
+                                                                 spec.feature_source))(s_vars, ex, k_rng)
+      return loop.create_state(config.train, s_vars, total, s_rng, {"projector": p_params})
+    fn = kd_step.make_distill_step(s_fns, t_fns, proj, spec, lr_fn)
+  else:
+    from mambakd_jax.distill import baselines
+    kd = baselines.make_baseline(config)
+
+    def make_state():
+      s_vars = s_fns.init(p_rng, ex)
+      if method == "sparsekd":
+        s_vars, _ = baselines.sparsekd_init(teacher_variables, s_vars, t_config.model, config.model)
+      adapter = jax.jit(lambda sv, tv, b, r: baselines.init_baseline(kd, s_fns, sv, t_fns, tv, b, r))(
+          s_vars, teacher_variables, ex, k_rng)
+      return loop.create_state(config.train, s_vars, total, s_rng, {"kd": adapter})
+    fn = baselines.make_baseline_distill_step(s_fns, t_fns, kd, lr_fn)
+  mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
+  sharding.check_batch_divisible(int(config.train.batch_size), mesh)
+  step = sharding.jit_data_parallel(fn, mesh, num_replicated_args=2)
+  res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
+                      step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, step_args=(teacher_variables,),
+                      eval_fn=_eval_fn(config, s_fns, val_ds, workdir, "distill"), desc="distill")
+  return variables_of(res.state), res
+
+
+def _cached_eval(config, fns, variables, val_ds, workdir: str, tag: str) -> Dict[str, Any]:
+  """Evaluates once per checkpoint: results cached in <workdir>/eval.json keyed by the latest step
+  (the loop's final validation writes the same key, so it is not repeated)."""
+  ck = os.path.join(workdir, "checkpoints")
+  steps = sorted(int(d) for d in os.listdir(ck) if d.isdigit()) if os.path.isdir(ck) else []
+  key = f"{tag}@{steps[-1] if steps else 'none'}"
+  path = os.path.join(workdir, "eval.json")
+  if os.path.isfile(path):
+    with open(path) as f:
+      cached = json.load(f)
+    if cached.get("key") == key:
+      return cached["metrics"]
+  m = evaluate(config, fns, variables, val_ds, _eval_limit(config))
+  _write_eval(workdir, key, m)
+  return m
+
+
+def complexity(config) -> Dict[str, Any]:
+  from mambakd_jax.bench.complexity import measure_complexity
+  return measure_complexity(config, None, runs=int(config.eval.latency_runs),
+                            warmup=int(config.eval.latency_warmup))
+
+
+def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
+  """The whole pipeline; returns the results dict (also printed as a table and written to results.json)."""
+  from mambakd_jax.eval.cpr import cpr
+  sharding.maybe_initialize_distributed()
+  t0 = time.time()
+  workdir = os.path.abspath(workdir)
+  os.makedirs(workdir, exist_ok=True)
+  save_config(config, workdir)
+  _log(f"workdir {workdir}; devices {jax.devices()}")
+  train_ds, val_ds = datasets(config, workdir)
+  _log(f"data: {len(train_ds)} train / {len(val_ds)} val samples ({time.time() - t0:.0f}s)")
+  t_cfg = teacher_config(config)
+  rows: Dict[str, Dict[str, Any]] = {}
+
+  # Teacher.
+  t_dir = os.path.join(workdir, "teacher")
+  if str(config.teacher.ckpt):
+    step, t_vars = restore_variables(str(config.teacher.ckpt))
+    _log(f"teacher: loaded step {step} from {config.teacher.ckpt}")
+    t_eval_dir = t_dir
+    os.makedirs(t_eval_dir, exist_ok=True)
+  else:
+    _log("stage: teacher")
+    t_vars, _ = train_detector(t_cfg, t_dir, train_ds, val_ds, desc="teacher")
+  t_fns = loop.detector_fns(t_cfg)
+  rows["teacher"] = {"name": t_cfg.name, **_cached_eval(t_cfg, t_fns, t_vars, val_ds, t_dir,
+                                                         "teacher-ckpt" if str(config.teacher.ckpt) else "teacher")}
+
+  s_fns = loop.detector_fns(config)
+  if bool(config.run.student_without_kd):
+    _log(f"stage: {config.name} without KD")
+    s_dir = os.path.join(workdir, "student")
+    s_vars, _ = train_detector(config, s_dir, train_ds, val_ds, desc="student")
+    rows["student"] = {"name": f"{config.name}", **_cached_eval(config, s_fns, s_vars, val_ds, s_dir, "student")}
+
+  _log(f"stage: {config.name} + KD ({config.distill.method})")
+  k_dir = os.path.join(workdir, "student_kd")
+  k_vars, _ = distill_student(config, t_cfg, t_vars, k_dir, train_ds, val_ds)
+  rows["student_kd"] = {"name": f"{config.name}+KD", **_cached_eval(config, s_fns, k_vars, val_ds, k_dir, "distill")}
+
+  _log("stage: complexity (batch-1 latency, params)")
+  t_cx, s_cx = complexity(t_cfg), complexity(config)
+  for key, cx in (("teacher", t_cx), ("student", s_cx), ("student_kd", s_cx)):
+    if key in rows:
+      rows[key].update(params=cx["params"], activations=cx["activations"], latency_ms=cx["latency_ms"])
+  for key in ("student", "student_kd"):
+    if key in rows:
+      try:
+        rows[key]["cpr"] = cpr(rows[key]["latency_ms"], rows["teacher"]["latency_ms"], rows[key]["mAP"],
+                               rows["teacher"]["mAP"])
+      except ValueError as e:   # e.g. teacher mAP 0 on a very short demo run
+        warnings.warn(f"CPR undefined for {key}: {e}")
+        rows[key]["cpr"] = None
+  result = {"mode": "run", "config": config.name, "scale": config.scale, "workdir": workdir,
+            "device": t_cx.get("device", ""), "seconds": round(time.time() - t0, 1),
+            "models": rows}
+  with open(os.path.join(workdir, "results.json"), "w") as f:
+    json.dump(result, f, indent=2)
+  print(format_table(rows, result["device"]), file=sys.stderr, flush=True)
+  return result
+
+
+def format_table(rows: Mapping[str, Mapping[str, Any]], device: str = "") -> str:
+  """The final comparison table (params, latency, mAP, NDS, CPR)."""
+  f = lambda v, spec: "-" if v is None else format(v, spec)
+  lines = [f"{'model':<22}{'params (M)':>12}{'latency (ms)':>14}{'mAP':>8}{'NDS':>8}{'CPR':>8}"]
+  for r in rows.values():
+    p = r.get("params")
+    lines.append(f"{r['name']:<22}{f(None if p is None else p / 1e6, '.3f'):>12}"
+                 f"{f(r.get('latency_ms'), '.1f'):>14}{f(r.get('mAP'), '.4f'):>8}{f(r.get('NDS'), '.4f'):>8}"
+                 f"{f(r.get('cpr'), '.3f'):>8}")
+  if device:
+    lines.append(f"latency device: {device}")
+  return "\n".join(lines)

@@ -1,0 +1,272 @@
+"""Tests of the 3D backbones (models/backbone3d.py, models/sparse_conv_encoder.py).
+
+References are independent: numpy orderings / loops, direct MambaBlock calls on hand-built
+sequences, dense numpy convolutions, and re-running the same voxels with extra padding rows.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mambakd_jax.config import make_config
+from mambakd_jax.models.backbone3d import (LIONBlock, LIONLayer, MambaBackbone3D, MultiBranchBlock,
+                                           PositionEmbeddingLearned, level_capacities)
+from mambakd_jax.models.mamba import MambaBlock
+from mambakd_jax.models.sparse_conv_encoder import SparseConvEncoder, StridedSparseConv
+from mambakd_jax.ops.voxels import SparseVoxels
+
+SHAPE = (8, 32, 32)  # (Z, Y, X)
+
+
+def micro_backbone_cfg(**overrides):
+  """A one-block multi-branch backbone small enough to compile quickly."""
+  b = make_config("tiny").model.backbone3d
+  b.num_blocks = 1
+  b.depths = [1]
+  b.shallow_layers = [1]
+  b.window_shapes = [[8, 8, 8]]
+  b.group_sizes = [32]
+  b.dow_strides_z = [2]
+  b.out_window = [8, 8, 4]
+  b.out_group_size = 32
+  b.feature_dim = 8
+  b.d_state = 4
+  b.drop_path = 0.0
+  for k, v in overrides.items():
+    b[k] = v
+  return b
+
+
+def random_voxels(seed, n_per_sample=(40, 30), capacity=160, channels=8, shape=SHAPE, spread_rows=False):
+  """Clustered unique voxels for len(n_per_sample) samples, padded to `capacity` rows."""
+  rng = np.random.default_rng(seed)
+  z_, y_, x_ = shape
+  rows = []
+  for b, n in enumerate(n_per_sample):
+    seen = set()
+    centre = rng.integers([0, 4, 4], [z_, y_ - 4, x_ - 4])
+    while len(seen) < n:
+      c = np.clip(centre + rng.integers(-3, 4, 3), 0, [z_ - 1, y_ - 1, x_ - 1])
+      seen.add(tuple(int(v) for v in c))
+      if rng.random() < 0.1:
+        centre = rng.integers([0, 4, 4], [z_, y_ - 4, x_ - 4])
+    rows += [(b,) + c for c in sorted(seen)]
+  rows = np.asarray(rows, np.int32)
+  n = len(rows)
+  feats = rng.normal(size=(n, channels)).astype(np.float32)
+  pos = np.arange(n)
+  if spread_rows:  # valid rows interleaved with padding rows
+    pos = np.sort(rng.choice(capacity, n, replace=False))
+  coords = np.zeros((capacity, 4), np.int32)
+  f = np.zeros((capacity, channels), np.float32)
+  mask = np.zeros((capacity,), bool)
+  coords[pos], f[pos], mask[pos] = rows, feats, True
+  return SparseVoxels(jnp.asarray(f), jnp.asarray(coords), jnp.asarray(mask), shape, len(n_per_sample))
+
+
+def by_coord(v):
+  """{(b, z, y, x): feature row} of the valid voxels."""
+  c = np.asarray(v.coords)
+  f = np.asarray(v.features)
+  m = np.asarray(v.mask)
+  return {tuple(c[i]): f[i] for i in np.flatnonzero(m)}
+
+
+def assert_same_voxels(a, b, atol=2e-5):
+  da, db = by_coord(a), by_coord(b)
+  assert set(da) == set(db)
+  for k in da:
+    np.testing.assert_allclose(da[k], db[k], atol=atol, rtol=1e-4)
+
+
+def test_level_capacities():
+  assert level_capacities(100, 2, 0.5) == (100, 50, 25)
+  assert level_capacities(7, 1, 0.5) == (7, 4)
+  with pytest.raises(ValueError):
+    level_capacities(10, 1, 0.0)
+
+
+def test_lion_layer_matches_direct_mamba_on_sorted_sequences():
+  """One window covering the grid and G >= N_b: each direction pass is MambaBlock on the
+  sample's voxels sorted by (x, y, z) resp. (y, x, z), tail slots = cyclic repeats."""
+  v = random_voxels(0, n_per_sample=(20, 13), capacity=48, channels=8)
+  g = 32
+  layer = LIONLayer(8, (32, 32, 8), g, shift=False, d_state=4, drop_path=0.0)
+  params = layer.init(jax.random.PRNGKey(0), v, False)["params"]
+  out = layer.apply({"params": params}, v, False)
+
+  c = np.asarray(v.coords)
+  m = np.asarray(v.mask)
+  feats = np.asarray(v.features).copy()
+  mb = MambaBlock(8, d_state=4, drop_path=0.0)
+  for d, name in (("x", "mamba_x0"), ("y", "mamba_y1")):
+    new = feats.copy()
+    for b in range(2):
+      rows = np.flatnonzero(m & (c[:, 0] == b))
+      z, y, x = c[rows, 1], c[rows, 2], c[rows, 3]
+      order = np.lexsort((z, y, x)) if d == "x" else np.lexsort((z, x, y))
+      srt = rows[order]
+      seq = feats[srt][np.arange(g) % len(srt)]
+      res = np.asarray(mb.apply({"params": params[name]}, jnp.asarray(seq[None]), jnp.ones((1, g), bool), True))[0]
+      new[srt] = res[:len(srt)]
+    feats = new
+  np.testing.assert_allclose(np.asarray(out.features)[m], feats[m], atol=3e-5, rtol=1e-4)
+  assert np.all(np.asarray(out.features)[~m] == 0)
+
+
+def test_position_embedding_formula():
+  v = random_voxels(1, n_per_sample=(10,), capacity=16, channels=4)
+  pe = PositionEmbeddingLearned(6)
+  variables = pe.init(jax.random.PRNGKey(0), v, False)
+  out = np.asarray(pe.apply(variables, v, False))
+  p = variables["params"]
+  z_, y_, x_ = SHAPE
+  c = np.asarray(v.coords).astype(np.float64)
+  pos = np.stack([(c[:, 3] - x_ / 2) / x_ * 2 * 3.1415, (c[:, 2] - y_ / 2) / y_ * 2 * 3.1415,
+                  (c[:, 1] - z_ / 2) / z_ * 2 * 3.1415], 1)
+  h = pos @ np.asarray(p["fc1"]["kernel"]) + np.asarray(p["fc1"]["bias"])
+  h = h / np.sqrt(1.0 + 1e-5) * np.asarray(p["bn"]["scale"]) + np.asarray(p["bn"]["bias"])
+  h = np.maximum(h, 0) @ np.asarray(p["fc2"]["kernel"]) + np.asarray(p["fc2"]["bias"])
+  m = np.asarray(v.mask)
+  np.testing.assert_allclose(out[m], h[m], atol=1e-4)
+  assert np.all(out[~m] == 0)
+
+
+def test_lion_block_counts_dropped_voxels_like_numpy():
+  """Level-1 capacity too small: dropped = children whose parent (by key order) is beyond it."""
+  v = random_voxels(2, n_per_sample=(40, 30), capacity=80, channels=8)
+  blk = LIONBlock(8, 1, (8, 8, 8), 32, (2, 2, 2), shift=False, coarse_capacity=0.1,
+                  mamba=dict(d_state=4, drop_path=0.0))
+  variables = blk.init(jax.random.PRNGKey(0), v, False)
+  out, dropped = blk.apply(variables, v, False)
+  c = np.asarray(v.coords)[np.asarray(v.mask)]
+  z_, y_, x_ = (4, 16, 16)
+  par = c // np.array([1, 2, 2, 2])
+  key = ((par[:, 0] * z_ + par[:, 1]) * y_ + par[:, 2]) * x_ + par[:, 3]
+  kept = set(np.unique(key)[:math.ceil(80 * 0.1)])
+  expect = int(sum(k not in kept for k in key))
+  assert expect > 0
+  assert int(dropped) == expect
+  assert out.features.shape == (80, 8)
+
+
+def _run_backbone(b, v, variables=None):
+  model = MambaBackbone3D(b)
+  if variables is None:
+    variables = jax.jit(lambda vv: model.init(jax.random.PRNGKey(0), vv, False))(v)
+  fn = jax.jit(lambda var, vv: model.apply(var, vv, False, return_stats=True))
+  return variables, fn(variables, v)
+
+
+def test_backbone_shapes_masks_and_padding_invariance():
+  b = micro_backbone_cfg()
+  v1 = random_voxels(3, capacity=160)
+  v2 = random_voxels(3, capacity=256, spread_rows=True)  # same voxels, more + interleaved padding
+  variables, (f1, blocks1, s1) = _run_backbone(b, v1)
+  _, (f2, blocks2, s2) = _run_backbone(b, v2, variables)
+  # shapes and masks
+  assert f1.features.shape == (160, 8) and f1.coords.shape == (160, 4)
+  assert f1.spatial_shape == (4, 32, 32)
+  assert len(blocks1) == 1 and blocks1[0].spatial_shape == SHAPE
+  assert np.all(np.asarray(f1.features)[~np.asarray(f1.mask)] == 0)
+  assert int(s1["dropped_voxels"]) == 0 and int(s2["dropped_voxels"]) == 0
+  # diffusion adds voxels, z-merging by 2 halves the height
+  assert int(f1.mask.sum()) > 0
+  assert np.all(np.asarray(f1.coords)[np.asarray(f1.mask), 1] < 4)
+  # padding invariance of every valid output
+  assert_same_voxels(blocks1[0], blocks2[0])
+  assert_same_voxels(f1, f2)
+
+
+@pytest.mark.parametrize("branches,fusion,kind", [
+    (("shallow", "deep"), "sum", "multi_branch"), (("shallow",), "sum", "multi_branch"),
+    (("deep",), "sum", "multi_branch"), (("shallow", "deep"), "concat", "multi_branch"),
+    (("deep",), "sum", "lion")])
+def test_branch_options_structure(branches, fusion, kind):
+  """Parameter trees and output shapes per branch option (abstract evaluation, no compile)."""
+  b = micro_backbone_cfg(branches=branches, fusion=fusion, type=kind)
+  v = random_voxels(4, capacity=96)
+  model = MambaBackbone3D(b)
+  variables = jax.eval_shape(lambda vv: model.init(jax.random.PRNGKey(0), vv, False), v)
+  blk = variables["params"]["block0"]
+  if kind == "lion":
+    assert "enc0" in blk and "merge0" in blk and "dec0" in blk and "shallow" not in blk
+  else:
+    assert ("shallow" in blk) == ("shallow" in branches)
+    assert ("deep" in blk) == ("deep" in branches)
+    assert ("fuse" in blk) == (fusion == "concat")
+    if fusion == "concat":
+      assert blk["fuse"]["kernel"].shape == (8 * len(branches), 8)
+  assert "dow0" in variables["params"] and "linear_out" in variables["params"]
+  out, blocks = jax.eval_shape(lambda var, vv: model.apply(var, vv, False), variables, v)
+  assert out.features.shape == (96, 8) and len(blocks) == 1
+
+
+def test_mbb_sum_fusion_equals_branch_sum():
+  """MBB 'sum' = x + shallow(x) + deep(x), with the branches applied on their own."""
+  from mambakd_jax.models.backbone3d import ShallowBranch
+  v = random_voxels(5, n_per_sample=(24,), capacity=40, channels=8)
+  mk = dict(d_state=4, drop_path=0.0)
+  mbb = MultiBranchBlock(8, 1, 1, (8, 8, 8), 32, ("shallow", "deep"), "sum", shift=False, mamba=mk)
+  variables = mbb.init(jax.random.PRNGKey(1), v, False)
+  out, _ = mbb.apply(variables, v, False)
+  p, bs = variables["params"], variables["batch_stats"]
+  sh = ShallowBranch(8, 1, (8, 8, 8), 32, False, mk).apply({"params": p["shallow"]}, v, False)
+  dp, _ = LIONBlock(8, 1, (8, 8, 8), 32, (2, 2, 2), False, 0.5, mk).apply(
+      {"params": p["deep"], "batch_stats": bs["deep"]}, v, False)
+  m = np.asarray(v.mask)
+  expect = np.asarray(v.features) + np.asarray(sh.features) + np.asarray(dp.features)
+  np.testing.assert_allclose(np.asarray(out.features)[m], expect[m], atol=1e-5)
+  with pytest.raises(ValueError, match="branches"):
+    MultiBranchBlock(8, 1, 1, (8, 8, 8), 32, ("wide",), "sum", mamba=mk).init(jax.random.PRNGKey(0), v, False)
+
+
+def test_backbone_rejects_bad_config():
+  b = micro_backbone_cfg()
+  b.depths = [1, 1]
+  v = random_voxels(6, capacity=96)
+  with pytest.raises(ValueError, match="depths"):
+    MambaBackbone3D(b).init(jax.random.PRNGKey(0), v, False)
+
+
+def test_strided_sparse_conv_matches_dense_numpy():
+  v = random_voxels(7, n_per_sample=(30, 20), capacity=64, channels=3)
+  conv = StridedSparseConv(4, (2, 1, 2))
+  variables = conv.init(jax.random.PRNGKey(0), v, False)
+  out, dropped = conv.apply(variables, v, False)
+  w = np.asarray(variables["params"]["kernel"])  # (sz*sy*sx, Cin, Cout)
+  bnp = variables["params"]["bn"]
+  ref = {}
+  c = np.asarray(v.coords)
+  f = np.asarray(v.features)
+  for i in np.flatnonzero(np.asarray(v.mask)):
+    b, z, y, x = c[i]
+    key = (b, z // 2, y, x // 2)
+    o = (z % 2) * 2 + (x % 2)
+    ref[key] = ref.get(key, 0) + f[i] @ w[o]
+  for k in ref:
+    ref[k] = np.maximum(ref[k] / np.sqrt(1 + 1e-3) * np.asarray(bnp["scale"]) + np.asarray(bnp["bias"]), 0)
+  got = by_coord(out)
+  assert set(got) == set(ref) and int(dropped) == 0
+  assert out.spatial_shape == (4, 32, 16)
+  for k in ref:
+    np.testing.assert_allclose(got[k], ref[k], atol=1e-5)
+
+
+def test_sparse_conv_encoder_shapes_and_padding_invariance():
+  b = make_config("tiny").model.backbone3d
+  b.type = "sparse_conv"
+  enc = SparseConvEncoder(b)
+  v1 = random_voxels(8, capacity=100, channels=16)
+  v2 = random_voxels(8, capacity=180, channels=16, spread_rows=True)
+  variables = enc.init(jax.random.PRNGKey(0), v1, False)
+  f1, lv1, s1 = enc.apply(variables, v1, False, return_stats=True)
+  f2, lv2, _ = enc.apply(variables, v2, False, return_stats=True)
+  assert f1.spatial_shape == (2, 32, 32) and f1.num_channels == int(b.conv_out_channels)
+  assert len(lv1) == len(b.conv_channels) and int(s1["dropped_voxels"]) == 0
+  assert_same_voxels(f1, f2, atol=1e-4)
+  for a, c in zip(lv1, lv2):
+    assert_same_voxels(a, c, atol=1e-4)
