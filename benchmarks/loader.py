@@ -95,6 +95,19 @@ def main() -> None:
     ds.get_batch([(2 * s) % len(ds), (2 * s + 1) % len(ds)], 1)
   rows.append((f"get_batch, {int(cfg.data.num_workers)} sample threads",
                a.batches * bs / (time.perf_counter() - t)))
+  try:
+    import grain  # pylint: disable=g-import-not-at-top
+    g = ds.as_grain(bs, 0).to_iter_dataset().mp_prefetch(grain.MultiprocessingOptions(num_workers=2))
+    git = iter(g)
+    next(git)  # spawns the 2 worker processes
+    n = min(a.batches, ds.steps_per_epoch(bs) - 1)
+    t = time.perf_counter()
+    for _ in range(n):
+      next(git)
+    rows.append(("grain MapDataset + mp_prefetch, 2 processes", n * bs / (time.perf_counter() - t)))
+    del git
+  except Exception as e:  # pylint: disable=broad-except
+    print(f"grain mp_prefetch: skipped ({type(e).__name__}: {str(e)[:200]})")
   base = rows[0][1]
 
   def show(rs):

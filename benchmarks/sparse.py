@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mambakd_jax.data.voxelize import voxelize
+from mambakd_jax.data.voxelize import voxelize, voxelize_jax
 from mambakd_jax.ops import sparse, window
 
 PCR = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
@@ -166,6 +166,11 @@ def main() -> None:
     spc = 12.0 * len(pts) / 300_000  # the spconv figure, scaled linearly in points
     emit(f"{name:<26}{len(pts):9d}{int(res.mask.sum()):9d}{ms:10.1f}{mib:10.1f}{naive_s}{ratio_s}"
          f"{spc:11.1f}{ms / spc:12.2f}")
+
+  vj = lambda p: voxelize_jax(p, None, tuple(PCR), tuple(VS), 200_000)
+  for name, pts in (("voxelize_jax (jit), 1 sweep", frame), ("voxelize_jax (jit), 10 sw.", sweeps)):
+    ms, mib = jit_time(vj, (jnp.asarray(pts),), args.repeats)
+    emit(f"{name:<26}{len(pts):9d}{'':9}{ms:10.1f}{mib:10.1f}   (XLA estimate)")
 
   emit("")
   emit("subm_conv3d 3x3x3 (jit, float32) in a 32x360x360 grid; voxels = first N of the 10-sweep cloud")

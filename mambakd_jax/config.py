@@ -264,7 +264,7 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
     t.steps = 4
     t.ckpt_every_steps = 2
     t.log_every_steps = 1
-    t.eval_every_epochs = 1
+    t.eval_every_epochs = 1000      # validate only after the last step
   return t
 
 

@@ -84,12 +84,43 @@ def example_batch(ds) -> Dict[str, np.ndarray]:
 
 # ------------------------------------------------------------------------------------------ eval
 
+_FORWARD_CACHE: Dict[str, Callable] = {}
+
+
+def forward_fn(config) -> Callable:
+  """jit(variables, batch -> Detections) of the configured detector in eval mode, one per model config
+  (so validation during training, the final evaluation and the latency measurement share one compile)."""
+  key = config.model.to_json_best_effort() + config.data.to_json_best_effort()
+  if key not in _FORWARD_CACHE:
+    fns = loop.detector_fns(config)
+    _FORWARD_CACHE[key] = jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))
+  return _FORWARD_CACHE[key]
+
+
+def measure_latency(config, variables, batch, runs: int, warmup: int) -> float:
+  """Median wall time (ms) of one batch-1 inference (forward + decode) after `warmup` runs."""
+  fwd = forward_fn(config)
+  for _ in range(max(1, warmup)):
+    jax.block_until_ready(fwd(variables, batch))
+  times = []
+  for _ in range(max(1, runs)):
+    t = time.perf_counter()
+    jax.block_until_ready(fwd(variables, batch))
+    times.append((time.perf_counter() - t) * 1e3)
+  return float(np.median(times))
+
+
+def count_params(variables) -> int:
+  return int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"])))
+
+
 def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optional[int] = None
              ) -> Dict[str, Any]:
   """nuScenes metrics (mAP, NDS, per-class AP) of `variables` on `val_ds` (eval mode, batch 1)."""
   from mambakd_jax.eval import export as ev_export
   from mambakd_jax.eval import nuscenes_metrics as nm
-  fwd = jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))
+  del fns   # the forward comes from `forward_fn(config)` (shared compile)
+  fwd = forward_fn(config)
   dets = {}
   n = 0
   for batch, tokens in val_ds.eval_iterator(1):
@@ -267,12 +298,6 @@ def _cached_eval(config, fns, variables, val_ds, workdir: str, tag: str) -> Dict
   return m
 
 
-def complexity(config) -> Dict[str, Any]:
-  from mambakd_jax.bench.complexity import measure_complexity
-  return measure_complexity(config, None, runs=int(config.eval.latency_runs),
-                            warmup=int(config.eval.latency_warmup))
-
-
 def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   """The whole pipeline; returns the results dict (also printed as a table and written to results.json)."""
   from mambakd_jax.eval.cpr import cpr
@@ -302,6 +327,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
                                                          "teacher-ckpt" if str(config.teacher.ckpt) else "teacher")}
 
   s_fns = loop.detector_fns(config)
+  s_vars = None
   if bool(config.run.student_without_kd):
     _log(f"stage: {config.name} without KD")
     s_dir = os.path.join(workdir, "student")
@@ -313,11 +339,13 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   k_vars, _ = distill_student(config, t_cfg, t_vars, k_dir, train_ds, val_ds)
   rows["student_kd"] = {"name": f"{config.name}+KD", **_cached_eval(config, s_fns, k_vars, val_ds, k_dir, "distill")}
 
-  _log("stage: complexity (batch-1 latency, params)")
-  t_cx, s_cx = complexity(t_cfg), complexity(config)
-  for key, cx in (("teacher", t_cx), ("student", s_cx), ("student_kd", s_cx)):
+  _log("stage: batch-1 latency and parameters")
+  lat_batch = next(iter(val_ds.eval_iterator(1)))[0]
+  runs, warm = int(config.eval.latency_runs), int(config.eval.latency_warmup)
+  for key, cfg, v in (("teacher", t_cfg, t_vars), ("student", config, s_vars or k_vars),
+                      ("student_kd", config, k_vars)):
     if key in rows:
-      rows[key].update(params=cx["params"], activations=cx["activations"], latency_ms=cx["latency_ms"])
+      rows[key].update(params=count_params(v), latency_ms=measure_latency(cfg, v, lat_batch, runs, warm))
   for key in ("student", "student_kd"):
     if key in rows:
       try:
@@ -326,8 +354,10 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
       except ValueError as e:   # e.g. teacher mAP 0 on a very short demo run
         warnings.warn(f"CPR undefined for {key}: {e}")
         rows[key]["cpr"] = None
+  dev = jax.devices()[0]
+  device = f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{jax.device_count()} ({os.cpu_count()} host cpus)"
   result = {"mode": "run", "config": config.name, "scale": config.scale, "workdir": workdir,
-            "device": t_cx.get("device", ""), "seconds": round(time.time() - t0, 1),
+            "device": device, "seconds": round(time.time() - t0, 1),
             "models": rows}
   with open(os.path.join(workdir, "results.json"), "w") as f:
     json.dump(result, f, indent=2)

@@ -105,8 +105,8 @@ def test_loss_hand_case():
 def test_forward_shapes_and_topk():
   cfg = make_config("tiny")
   cfg.model.head.type = "center"
-  head = build_head(cfg)
-  assert isinstance(head, CenterHead)
+  assert isinstance(build_head(cfg), CenterHead)
+  head = _head()
   bev = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 16, 8)), jnp.float32)
   v = jax.jit(lambda kk, x: head.init(kk, x, train=False))(jax.random.PRNGKey(0), bev)
   out = jax.jit(lambda v, x: head.apply(v, x, train=False))(v, bev)

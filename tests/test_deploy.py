@@ -172,3 +172,22 @@ def test_detector_load_from_workdir(tmp_path, monkeypatch):
   assert seen == {}
   with pytest.raises(ValueError, match="neither an exported artifact"):
     ddet.Detector.load(str(tmp_path))
+
+
+def test_robot_demo_smoke_on_real_frames(tmp_path):
+  """experiments/robot_demo.py end to end (stand-in artifact) on the shared real LiDAR frames."""
+  sys.path.insert(0, os.path.join(ROOT, "experiments"))
+  import robot_demo
+  if not os.path.isdir(robot_demo.common.SHARED_DATA):
+    pytest.skip(f"real frames not found at {robot_demo.common.SHARED_DATA}")
+  inp = _inputs(_cloud())
+  art = str(tmp_path / "artifact")
+  md = dict(MD, class_names=["car", "pedestrian"])
+  dexp.export_predict_fn(_predict_fn(_variables(inp)), md, art)
+  out = str(tmp_path / "demo.json")
+  assert robot_demo.main(["--model", art, "--repeats", "2", "--score-thresh", "0.0", "--out", out]) == 0
+  frames = {f["frame"]: f for f in json.load(open(out))["frames"]}
+  assert set(frames) == {"nuscenes", "kitti", "livox"}
+  assert frames["nuscenes"]["points"] == 34688 and frames["kitti"]["points"] == 17238
+  assert all(f["median_ms"] > 0 for f in frames.values())
+  assert frames["nuscenes"]["stop_gt"] in (True, False) and frames["livox"]["stop_gt"] is None

@@ -178,3 +178,21 @@ def test_tfds_roundtrip(val_ds, tmp_path):
     np.testing.assert_array_equal(rec["points"], ref["points"])
     np.testing.assert_array_equal(rec["gt_boxes"], ref["gt_boxes"])
   assert "tensorflow" not in sys.modules
+
+
+def test_grain_map_dataset_matches_iterator(train_ds):
+  g = train_ds.as_grain(2, epoch=0)
+  assert len(g) == 4
+  it = train_ds.iterator(2, num_workers=0)
+  for k in range(2):
+    want = next(it)
+    got = g[k]
+    for key in want:
+      np.testing.assert_array_equal(got[key], want[key])
+  gi = iter(g.to_iter_dataset())
+  next(gi)
+  st = gi.get_state()
+  b1 = next(gi)
+  gi2 = iter(g.to_iter_dataset())
+  gi2.set_state(st)
+  np.testing.assert_array_equal(next(gi2)["points"], b1["points"])

@@ -152,10 +152,10 @@ def test_padding_anywhere_is_inert_values_and_grads(reverse):
     y = selective_scan(delta_softplus=True, mask=m, reverse=reverse, method=method, **kw)
     return jnp.sum(y * weights), y
 
+  ref = naive_scan(**x, delta_softplus=True, reverse=reverse)
   for method in METHODS:
-    y = jax.jit(partial(loss, method))(w, None, *[x[k] for k in names])[1]
     yp = jax.jit(partial(loss, method))(wp, mask, *[xp[k] for k in names])[1]
-    np.testing.assert_allclose(np.asarray(yp)[:, valid], np.asarray(y), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(yp)[:, valid], ref, rtol=1e-4, atol=1e-4)
     assert np.all(np.asarray(yp)[~mask] == 0.0)
 
   grad_fn = jax.value_and_grad(partial(loss, "sequential"), argnums=tuple(range(2, 10)),

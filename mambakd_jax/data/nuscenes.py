@@ -106,6 +106,9 @@ def build_infos(nusc, scene_names: Sequence[str], max_sweeps: int = 10,
   infos = []
   for scene_name, st in tqdm(tokens, desc="nuScenes infos", disable=not progress):
     sample = nusc.get("sample", st)
+    if "LIDAR_TOP" not in sample["data"]:
+      raise ValueError(f"sample {st} of {scene_name} has no LIDAR_TOP key frame "
+                       f"(sensors: {sorted(sample['data'])})")
     sd_tok = sample["data"]["LIDAR_TOP"]
     sd = nusc.get("sample_data", sd_tok)
     l2e, e2g = _sd_transforms(nusc, sd)

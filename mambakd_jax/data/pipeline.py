@@ -252,6 +252,31 @@ class Dataset:
       items = [self.get_item(i, epoch) for i in idx]
     return {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
 
+  def __getstate__(self):
+    """Picklable (for grain's worker processes): drops the thread pool and lock."""
+    st = dict(self.__dict__)
+    st["_pool"], st["_lock"] = None, None
+    return st
+
+  def __setstate__(self, st):
+    self.__dict__.update(st)
+    self._lock = threading.Lock()
+
+  def as_grain(self, batch_size: int, epoch: int, *, shuffle: Optional[bool] = None,
+               drop_remainder: Optional[bool] = None):
+    """One epoch as a `grain.MapDataset` of batch dicts (same batches as `iterator`).
+
+    For worker processes: `ds.as_grain(2, e).to_iter_dataset().mp_prefetch(
+    grain.MultiprocessingOptions(num_workers=2))` (spawned workers: call it under
+    `if __name__ == "__main__":`); its iterator has grain's JSON-able get_state/set_state.
+    """
+    import grain  # pylint: disable=g-import-not-at-top
+    shuffle = self.train if shuffle is None else shuffle
+    drop = self.train if drop_remainder is None else drop_remainder
+    order = self.epoch_order(epoch, shuffle).tolist()
+    return (grain.MapDataset.source(order).map(_ItemFn(self, int(epoch)))
+            .batch(int(batch_size), drop_remainder=drop, batch_fn=_stack_items))
+
   # ---- iteration -------------------------------------------------------------------------
   def epoch_order(self, epoch: int, shuffle: bool) -> np.ndarray:
     n = len(self)
@@ -283,6 +308,20 @@ class Dataset:
                        num_epochs=1, prefetch=2, force_eval=True)
     for batch, idx in it.iter_with_indices():
       yield batch, [self.tokens[i] if i >= 0 else "" for i in idx]
+
+
+class _ItemFn:
+  """Picklable map function: sample index -> static-shape sample of a fixed epoch."""
+
+  def __init__(self, ds: Dataset, epoch: int):
+    self.ds, self.epoch = ds, epoch
+
+  def __call__(self, i: int) -> Dict[str, np.ndarray]:
+    return self.ds.get_item(int(i), self.epoch)
+
+
+def _stack_items(items: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+  return {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
 
 
 class BatchIterator:
