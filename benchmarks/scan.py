@@ -6,7 +6,8 @@
 Every (length, mode, method) runs in its own subprocess so that the process peak RSS
 (`resource.getrusage(...).ru_maxrss`) belongs to that method alone; XLA's own temp-buffer size
 (`compiled.memory_analysis().temp_size_in_bytes`) is reported too. Times are after a warm-up
-(compile + one run): min and median over the repeats, wall clock. The "floor" row is the
+(compile + one run): min and median wall clock over the repeats, and the min process CPU time
+(all threads; less sensitive than wall time to other processes sharing the cores). The "floor" row is the
 memory-traffic floor of a fused forward scan: bytes of u, delta, B, C read + y written, divided
 by the copy bandwidth measured here. The table goes to stdout and to --out.
 """
@@ -61,18 +62,19 @@ def _worker(args: argparse.Namespace) -> None:
   except Exception:  # memory analysis is optional per backend
     temp_mb = float("nan")
   jax.block_until_ready(compiled(*inputs))  # warm-up
-  t0 = time.perf_counter()
-  jax.block_until_ready(compiled(*inputs))
-  first = time.perf_counter() - t0
-  reps = max(2, min(args.reps, int(args.budget_s / max(first, 1e-3))))
-  times = [first]
-  for _ in range(reps - 1):
-    t0 = time.perf_counter()
+  times, cpu_times = [], []
+  while True:
+    t0, c0 = time.perf_counter(), time.process_time()
     jax.block_until_ready(compiled(*inputs))
     times.append(time.perf_counter() - t0)
+    cpu_times.append(time.process_time() - c0)
+    reps = max(2, min(args.reps, int(args.budget_s / max(times[0], 1e-3))))
+    if len(times) >= reps:
+      break
   rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
   resolved = default_method() if args.method == "auto" else args.method
   print(json.dumps({"min_s": min(times), "median_s": statistics.median(times), "reps": len(times),
+                    "cpu_s": min(cpu_times),
                     "temp_mb": temp_mb, "peak_rss_mb": rss_mb, "resolved": resolved,
                     "device": str(jax.devices()[0].device_kind)}))
 
@@ -127,8 +129,8 @@ def main() -> None:
   emit(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
        f"jax {jax.__version__} backend={jax.default_backend()} "
        f"({jax.devices()[0].device_kind}), load avg at start {load[0]:.1f}")
-  header = (f"{'L':>5} {'mode':8} {'method':22} {'min ms':>9} {'med ms':>9} "
-            f"{'x vs seq':>8} {'XLA temp MB':>11} {'peak RSS MB':>11}")
+  header = (f"{'L':>5} {'mode':8} {'method':22} {'min ms':>9} {'med ms':>9} {'x vs seq':>8} "
+            f"{'cpu ms':>9} {'x cpu':>6} {'XLA temp MB':>11} {'peak RSS MB':>11}")
   for mode in args.modes:
     for length in args.lengths:
       emit()
@@ -145,10 +147,11 @@ def main() -> None:
           continue
         r = json.loads(proc.stdout.strip().splitlines()[-1])
         results[method] = r
-        base = results.get("sequential", r)["min_s"]
+        base = results.get("sequential", r)
         name = method if method != "auto" else f"auto (= {r['resolved']})"
         emit(f"{length:>5} {mode:8} {name:22} {r['min_s'] * 1e3:9.1f} {r['median_s'] * 1e3:9.1f} "
-             f"{base / r['min_s']:8.2f} {r['temp_mb']:11.1f} {r['peak_rss_mb']:11.0f}")
+             f"{base['min_s'] / r['min_s']:8.2f} {r['cpu_s'] * 1e3:9.1f} "
+             f"{base['cpu_s'] / r['cpu_s']:6.2f} {r['temp_mb']:11.1f} {r['peak_rss_mb']:11.0f}")
       if mode == "fwd":
         floor_s, bw = _floor(args, length)
         best = min(r["min_s"] for r in results.values()) if results else float("nan")

@@ -59,11 +59,10 @@ def test_lion_config_shapes_and_bn_settings():
   net = BaseBEVResBackbone(b.layer_nums, b.layer_strides, b.num_filters, b.upsample_strides, b.num_upsample_filters)
   x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 24, 8)), jnp.float32)
   v = jax.jit(lambda k, a: net.init(k, a, train=False))(jax.random.PRNGKey(0), x)
-  y = jax.jit(lambda v, a: net.apply(v, a, train=False))(v, x)
+  # Train mode: running mean <- 0.99 * old + 0.01 * batch mean (PyTorch momentum 0.01), eps 1e-3.
+  y, upd = jax.jit(lambda v, a: net.apply(v, a, train=True, mutable=["batch_stats"]))(v, x)
   assert y.shape == (2, 8, 12, sum(b.num_upsample_filters)) and net.out_stride == 2.0
   assert net.out_channels == y.shape[-1]
-  # Train mode: running mean <- 0.99 * old + 0.01 * batch mean (PyTorch momentum 0.01), eps 1e-3.
-  _, upd = jax.jit(lambda v, a: net.apply(v, a, train=True, mutable=["batch_stats"]))(v, x)
   h = jax.lax.conv_general_dilated(x, v["params"]["level0_block0"]["conv1"]["kernel"], (1, 1), ((1, 1), (1, 1)),
                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
   expect = 0.01 * np.asarray(h).mean(axis=(0, 1, 2))

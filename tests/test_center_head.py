@@ -20,6 +20,11 @@ def _head():
   return CenterHead.from_config(cfg.model.head, cfg.data.class_names, PCR, VOX)
 
 
+HEAD = _head()
+BEV = jnp.asarray(np.random.default_rng(1).normal(size=(2, 16, 16, 8)), jnp.float32)
+_init = jax.jit(lambda k, x: HEAD.init(k, x, train=False))   # shared compile
+
+
 def _gt():
   gt = np.zeros((4, 9), np.float32)
   gt[0] = [1.3, 2.1, -1, 4, 1.8, 1.5, 0.3, 1.0, 0.5]
@@ -106,9 +111,8 @@ def test_forward_shapes_and_topk():
   cfg = make_config("tiny")
   cfg.model.head.type = "center"
   assert isinstance(build_head(cfg), CenterHead)
-  head = _head()
-  bev = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 16, 8)), jnp.float32)
-  v = jax.jit(lambda kk, x: head.init(kk, x, train=False))(jax.random.PRNGKey(0), bev)
+  head, bev = HEAD, BEV
+  v = _init(jax.random.PRNGKey(0), bev)
   out = jax.jit(lambda v, x: head.apply(v, x, train=False))(v, bev)
   q, k = head.max_detections, head.num_classes
   assert out.heatmap.shape == (2, 16, 16, k) and out.dense_boxes.shape == (2, 16, 16, 10)
@@ -149,12 +153,14 @@ def test_decode_per_class_nms_and_threshold():
 
 
 def test_tiny_center_head_overfits():
-  head = _head()
-  bev = jnp.asarray(np.random.default_rng(1).normal(size=(1, 16, 16, 8)), jnp.float32)
+  # Sample 0 holds a car and a pedestrian; sample 1 has no GT.
+  head, bev = HEAD, BEV
   gt, lab, mask = _gt()
   gt, lab, mask = gt[:2], lab[:2], mask[:2]
-  batch = {"gt_boxes": jnp.asarray(gt[None]), "gt_labels": jnp.asarray(lab[None]), "gt_mask": jnp.asarray(mask[None])}
-  v = jax.jit(lambda kk, x: head.init(kk, x, train=False))(jax.random.PRNGKey(0), bev)
+  gtb = np.stack([gt, np.zeros_like(gt)])
+  labb = np.stack([lab, np.full_like(lab, -1)])
+  batch = {"gt_boxes": jnp.asarray(gtb), "gt_labels": jnp.asarray(labb), "gt_mask": jnp.asarray(labb >= 0)}
+  v = _init(jax.random.PRNGKey(0), bev)
   opt = optax.adam(1e-2)
 
   def loss_fn(p, s):

@@ -225,10 +225,11 @@ def test_drop_path_per_group(params):
     jax.eval_shape(lambda p: block.apply(p, x, mask, deterministic=False), params)  # no rng
 
 
-def test_grad_under_jit_padding_gets_zero_gradient(params):
+def test_grad_under_jit_nan_padding_gets_zero_gradient(params):
   block = BLOCK
-  x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, D_MODEL))
   mask = jnp.array([[1, 1, 0, 1, 1, 0], [0, 1, 1, 1, 1, 1]], bool)
+  x = jax.random.normal(jax.random.PRNGKey(1), (2, 6, D_MODEL))
+  x = jnp.where(mask[..., None], x, jnp.nan)  # non-finite padding must stay inert
 
   def loss(p, x):
     return jnp.sum(jnp.sin(block.apply(p, x, mask)))
@@ -237,6 +238,8 @@ def test_grad_under_jit_padding_gets_zero_gradient(params):
   assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree_util.tree_leaves(gp))
   assert np.all(np.asarray(gx)[~np.asarray(mask)] == 0.0)
   assert np.abs(np.asarray(gx)[np.asarray(mask)]).sum() > 0
+  y = _apply(block, params, x, mask)
+  assert np.isfinite(y).all() and np.all(y[~np.asarray(mask)] == 0.0)
 
 
 def test_value_errors(params):

@@ -271,3 +271,30 @@ def test_value_errors():
     call(A=x["A"].astype(np.complex64))
   with pytest.raises(ValueError, match="unknown method"):
     call(method="cuda")
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_fused_custom_vjp_matches_finite_differences_of_naive_loop(reverse):
+  """float64: the hand-written adjoint of "fused" against central differences of `naive_scan`."""
+  rng = np.random.default_rng(21 + reverse)
+  with jax.enable_x64(True):
+    x, mask = make_inputs(rng, 2, 7, 2, 3, np.float64, with_mask=True)
+    names = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+    w = rng.standard_normal(x["u"].shape)
+
+    def f_jax(*args):
+      y = selective_scan(**dict(zip(names, args)), delta_softplus=True, mask=mask,
+                         reverse=reverse, method="fused")
+      return jnp.sum(y * w)
+
+    grads = jax.jit(jax.grad(f_jax, argnums=tuple(range(8))))(*[x[k] for k in names])
+  for i, k in enumerate(names):
+    for _ in range(2):
+      idx = tuple(rng.integers(0, s) for s in x[k].shape)
+      vals = []
+      for sign in (1.0, -1.0):
+        xx = {kk: vv.copy() for kk, vv in x.items()}
+        xx[k][idx] += sign * 1e-6
+        vals.append(np.sum(naive_scan(**xx, delta_softplus=True, mask=mask, reverse=reverse) * w))
+      fd = (vals[0] - vals[1]) / 2e-6
+      np.testing.assert_allclose(float(grads[i][idx]), fd, rtol=1e-5, atol=1e-7, err_msg=k)

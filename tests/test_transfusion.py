@@ -26,6 +26,11 @@ def _head(**kw):
   return h.clone(**kw) if kw else h
 
 
+HEAD = _head()
+BEV = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 16, 16)), jnp.float32)
+_init = jax.jit(lambda k, x: HEAD.init(k, x, train=False))   # shared compile for every test below
+
+
 # ----------------------------------------------------------------------------- targets
 def test_gaussian_radius_hand_values():
   # h = w = 4, overlap 0.1: a3 = 0.4, b3 = -1.6, c3 = -14.4 -> (-1.6 + sqrt(2.56 + 23.04)) / 2.
@@ -121,9 +126,8 @@ def test_hungarian_no_columns():
 
 # ----------------------------------------------------------------------------- forward
 def test_forward_shapes_and_query_invariants():
-  head = _head()
-  bev = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 16, 12)), jnp.float32)
-  v = jax.jit(lambda k, x: head.init(k, x, train=False))(jax.random.PRNGKey(0), bev)
+  head, bev = HEAD, BEV
+  v = _init(jax.random.PRNGKey(0), bev)
   out = jax.jit(lambda v, x: head.apply(v, x, train=False))(v, bev)
   q, k = head.num_proposals, head.num_classes
   assert out.heatmap.shape == (2, 16, 16, k) and out.query_logits.shape == (2, q, k)
@@ -253,14 +257,14 @@ def test_decode_scores_range_and_class_nms():
 
 # ----------------------------------------------------------------------------- overfit
 def test_tiny_head_overfits_two_boxes():
-  head = _head()
-  bev = jnp.asarray(np.random.default_rng(0).normal(size=(1, 16, 16, 16)), jnp.float32)
-  gt = np.zeros((1, 4, 9), np.float32)
+  # Sample 0 holds a car and a pedestrian; sample 1 has no GT at all (padding only).
+  head, bev = HEAD, BEV
+  gt = np.zeros((2, 4, 9), np.float32)
   gt[0, 0] = [1.3, 2.1, -1, 4, 1.8, 1.5, 0.3, 1.0, 0]
   gt[0, 1] = [-3.1, -2.2, -0.8, 0.8, 0.7, 1.7, 0.0, 0, 0]
-  lab = np.array([[0, 8, -1, -1]], np.int32)
+  lab = np.array([[0, 8, -1, -1], [-1, -1, -1, -1]], np.int32)
   batch = {"gt_boxes": jnp.asarray(gt), "gt_labels": jnp.asarray(lab), "gt_mask": jnp.asarray(lab >= 0)}
-  v = jax.jit(lambda k, x: head.init(k, x, train=False))(jax.random.PRNGKey(0), bev)
+  v = _init(jax.random.PRNGKey(0), bev)
   opt = optax.adam(3e-3)
 
   def loss_fn(p, stats):
@@ -300,13 +304,7 @@ def test_build_head_and_bad_input():
     _head().init(jax.random.PRNGKey(0), jnp.zeros((16, 16, 4)), False)
 
 
-def test_loss_without_gt_is_finite_and_geometry_is_checked():
-  head = _head()
-  bev = jnp.asarray(np.random.default_rng(0).normal(size=(1, 16, 16, 8)), jnp.float32)
-  v = jax.jit(lambda k, x: head.init(k, x, train=False))(jax.random.PRNGKey(0), bev)
-  batch = {"gt_boxes": jnp.zeros((1, 3, 9)), "gt_labels": jnp.full((1, 3), -1, jnp.int32),
-           "gt_mask": jnp.zeros((1, 3), bool)}
-  total, m = jax.jit(lambda v: head.loss(head.apply(v, bev, train=False), batch))(v)
-  assert np.isfinite(float(total)) and float(m["num_pos"]) == 0 and float(m["loss_bbox"]) == 0
+
+def test_head_checks_its_geometry():
   with pytest.raises(ValueError, match="geometry"):
-    head.init(jax.random.PRNGKey(0), jnp.zeros((1, 8, 8, 4)), False)
+    HEAD.init(jax.random.PRNGKey(0), jnp.zeros((1, 8, 8, 4)), False)

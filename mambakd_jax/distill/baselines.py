@@ -610,7 +610,10 @@ class PointDistillerKD(nn.Module):
     importance = jnp.where(found, jnp.max(ft, axis=-1), -jnp.inf)
     imp_sel, sel = jax.lax.top_k(importance, n)
     sel_mask = jnp.isfinite(imp_sel)
-    d2 = jnp.sum((ft[sel][:, None, :] - ft[None, :, :]) ** 2, axis=-1)         # (n, N)
+    fsel = ft[sel]
+    d2 = (jnp.sum(fsel ** 2, -1)[:, None] + jnp.sum(ft ** 2, -1)[None, :]
+          - 2.0 * fsel @ ft.T)                                                  # (n, N), no (n, N, C)
+    d2 = jnp.maximum(d2, 0.0).at[jnp.arange(n), sel].set(0.0)                   # self exactly 0
     d2 = jnp.where(found[None, :], d2, jnp.inf)
     neg, nbr = jax.lax.top_k(-d2, k)
     edge_mask = jnp.isfinite(neg)

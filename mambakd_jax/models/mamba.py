@@ -222,7 +222,7 @@ class MambaBlock(nn.Module):
     d_inner = self.expand * self.d_model
     if mask is not None:
       dest, pmask = pack_valid_first(mask)
-      xp = _pack(x, dest)
+      xp = jnp.where(pmask[..., None], _pack(x, dest), jnp.zeros((), x.dtype))  # even NaN is inert
     else:
       dest, pmask, xp = None, None, x
     xz = nn.Dense(2 * d_inner, use_bias=False, kernel_init=torch_linear_init(),

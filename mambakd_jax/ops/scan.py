@@ -307,6 +307,8 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
   _check_inputs(u, delta, A, B, C, D, z, delta_bias, mask, method)
   if method == "auto":
     method = default_method()
+  if u.shape[1] == 0:
+    return jnp.zeros_like(u)
   cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
   dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
   uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)
