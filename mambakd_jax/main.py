@@ -31,6 +31,7 @@ import warnings
 from typing import Any, Dict, Optional, Tuple
 
 from absl import app, flags
+from absl import logging as absl_logging
 from ml_collections import config_flags
 
 MODES = ("run", "params", "complexity", "train", "distill", "eval", "predict", "export")
@@ -192,6 +193,7 @@ def _enable_compilation_cache() -> None:
 def main(argv) -> None:
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
+  absl_logging.set_verbosity(absl_logging.WARNING)   # orbax logs every save at INFO
   config = _CONFIG.value
   if config is None:
     raise app.UsageError("--config is required, e.g. --config configs/student_h.py")

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from mambakd_jax.config import make_config
-from mambakd_jax.models.backbone3d import (LIONBlock, LIONLayer, MambaBackbone3D, MultiBranchBlock,
-                                           PositionEmbeddingLearned, level_capacities)
+from mambakd_jax.models.backbone3d import (LIONLayer, MambaBackbone3D, MultiBranchBlock, PatchMerging3D,
+                                           PositionEmbeddingLearned, count_dropped, level_capacities)
 from mambakd_jax.models.mamba import MambaBlock
 from mambakd_jax.models.sparse_conv_encoder import SparseConvEncoder, StridedSparseConv
 from mambakd_jax.ops.voxels import SparseVoxels
@@ -95,23 +95,27 @@ def test_lion_layer_matches_direct_mamba_on_sorted_sequences():
   v = random_voxels(0, n_per_sample=(20, 13), capacity=48, channels=8)
   g = 32
   layer = LIONLayer(8, (32, 32, 8), g, shift=False, d_state=4, drop_path=0.0)
-  params = layer.init(jax.random.PRNGKey(0), v, False)["params"]
-  out = layer.apply({"params": params}, v, False)
+  out, variables = jax.jit(lambda vv: layer.init_with_output(jax.random.PRNGKey(0), vv, False))(v)
+  params = variables["params"]
+  mb = MambaBlock(8, d_state=4, drop_path=0.0)
+  ref_fn = jax.jit(lambda p, seq: mb.apply({"params": p}, seq, jnp.ones(seq.shape[:2], bool), True))
 
   c = np.asarray(v.coords)
   m = np.asarray(v.mask)
   feats = np.asarray(v.features).copy()
-  mb = MambaBlock(8, d_state=4, drop_path=0.0)
   for d, name in (("x", "mamba_x0"), ("y", "mamba_y1")):
-    new = feats.copy()
+    seqs, srts = [], []
     for b in range(2):
       rows = np.flatnonzero(m & (c[:, 0] == b))
       z, y, x = c[rows, 1], c[rows, 2], c[rows, 3]
       order = np.lexsort((z, y, x)) if d == "x" else np.lexsort((z, x, y))
       srt = rows[order]
-      seq = feats[srt][np.arange(g) % len(srt)]
-      res = np.asarray(mb.apply({"params": params[name]}, jnp.asarray(seq[None]), jnp.ones((1, g), bool), True))[0]
-      new[srt] = res[:len(srt)]
+      seqs.append(feats[srt][np.arange(g) % len(srt)])
+      srts.append(srt)
+    res = np.asarray(ref_fn(params[name], jnp.asarray(np.stack(seqs))))
+    new = feats.copy()
+    for b, srt in enumerate(srts):
+      new[srt] = res[b, :len(srt)]
     feats = new
   np.testing.assert_allclose(np.asarray(out.features)[m], feats[m], atol=3e-5, rtol=1e-4)
   assert np.all(np.asarray(out.features)[~m] == 0)
@@ -135,50 +139,57 @@ def test_position_embedding_formula():
   assert np.all(out[~m] == 0)
 
 
-def test_lion_block_counts_dropped_voxels_like_numpy():
-  """Level-1 capacity too small: dropped = children whose parent (by key order) is beyond it."""
+def test_merge_drop_count_like_numpy():
+  """Level capacity too small: dropped = valid children whose parent (by key order) is beyond it."""
   v = random_voxels(2, n_per_sample=(40, 30), capacity=80, channels=8)
-  blk = LIONBlock(8, 1, (8, 8, 8), 32, (2, 2, 2), shift=False, coarse_capacity=0.1,
-                  mamba=dict(d_state=4, drop_path=0.0))
-  variables = blk.init(jax.random.PRNGKey(0), v, False)
-  out, dropped = blk.apply(variables, v, False)
+  cap = level_capacities(80, 1, 0.1)[1]
+  merge = PatchMerging3D(8, (2, 2, 2), diffusion=False, out_capacity=cap)
+  (parent, c2p), _ = jax.jit(lambda vv: merge.init_with_output(jax.random.PRNGKey(0), vv))(v)
   c = np.asarray(v.coords)[np.asarray(v.mask)]
   z_, y_, x_ = (4, 16, 16)
   par = c // np.array([1, 2, 2, 2])
   key = ((par[:, 0] * z_ + par[:, 1]) * y_ + par[:, 2]) * x_ + par[:, 3]
-  kept = set(np.unique(key)[:math.ceil(80 * 0.1)])
+  kept = set(np.unique(key)[:cap])
   expect = int(sum(k not in kept for k in key))
   assert expect > 0
-  assert int(dropped) == expect
-  assert out.features.shape == (80, 8)
+  assert int(count_dropped(v.mask, c2p)) == expect
+  assert parent.capacity == cap and int(parent.mask.sum()) == cap
 
 
-def _run_backbone(b, v, variables=None):
+def _run_backbone(b, v):
   model = MambaBackbone3D(b)
-  if variables is None:
-    variables = jax.jit(lambda vv: model.init(jax.random.PRNGKey(0), vv, False))(v)
-  fn = jax.jit(lambda var, vv: model.apply(var, vv, False, return_stats=True))
-  return variables, fn(variables, v)
+  fn = jax.jit(lambda vv: model.init_with_output(jax.random.PRNGKey(0), vv, False, return_stats=True,
+                                                 capture_intermediates=True))
+  return fn(v)
 
 
-def test_backbone_shapes_masks_and_padding_invariance():
+def test_backbone_shapes_masks_padding_invariance_and_sum_fusion():
   b = micro_backbone_cfg()
   v1 = random_voxels(3, capacity=160)
   v2 = random_voxels(3, capacity=256, spread_rows=True)  # same voxels, more + interleaved padding
-  variables, (f1, blocks1, s1) = _run_backbone(b, v1)
-  _, (f2, blocks2, s2) = _run_backbone(b, v2, variables)
+  (f1, blocks1, s1), var1 = _run_backbone(b, v1)
+  (f2, blocks2, s2), var2 = _run_backbone(b, v2)
+  # parameters do not depend on the capacity
+  jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)),
+               var1["params"], var2["params"])
   # shapes and masks
   assert f1.features.shape == (160, 8) and f1.coords.shape == (160, 4)
   assert f1.spatial_shape == (4, 32, 32)
   assert len(blocks1) == 1 and blocks1[0].spatial_shape == SHAPE
   assert np.all(np.asarray(f1.features)[~np.asarray(f1.mask)] == 0)
   assert int(s1["dropped_voxels"]) == 0 and int(s2["dropped_voxels"]) == 0
-  # diffusion adds voxels, z-merging by 2 halves the height
   assert int(f1.mask.sum()) > 0
   assert np.all(np.asarray(f1.coords)[np.asarray(f1.mask), 1] < 4)
   # padding invariance of every valid output
   assert_same_voxels(blocks1[0], blocks2[0])
   assert_same_voxels(f1, f2)
+  # MBB "sum" fusion (Fig. 2a): block output = input + shallow(input) + deep(input)
+  inter = var1["intermediates"]["block0"]
+  shallow = inter["shallow"]["__call__"][0]
+  deep = inter["deep"]["__call__"][0][0]
+  m = np.asarray(v1.mask)
+  expect = np.asarray(v1.features) + np.asarray(shallow.features) + np.asarray(deep.features)
+  np.testing.assert_allclose(np.asarray(blocks1[0].features)[m], expect[m], atol=1e-5)
 
 
 @pytest.mark.parametrize("branches,fusion,kind", [
@@ -190,7 +201,7 @@ def test_branch_options_structure(branches, fusion, kind):
   b = micro_backbone_cfg(branches=branches, fusion=fusion, type=kind)
   v = random_voxels(4, capacity=96)
   model = MambaBackbone3D(b)
-  variables = jax.eval_shape(lambda vv: model.init(jax.random.PRNGKey(0), vv, False), v)
+  (out, blocks), variables = jax.eval_shape(lambda vv: model.init_with_output(jax.random.PRNGKey(0), vv, False), v)
   blk = variables["params"]["block0"]
   if kind == "lion":
     assert "enc0" in blk and "merge0" in blk and "dec0" in blk and "shallow" not in blk
@@ -201,27 +212,15 @@ def test_branch_options_structure(branches, fusion, kind):
     if fusion == "concat":
       assert blk["fuse"]["kernel"].shape == (8 * len(branches), 8)
   assert "dow0" in variables["params"] and "linear_out" in variables["params"]
-  out, blocks = jax.eval_shape(lambda var, vv: model.apply(var, vv, False), variables, v)
   assert out.features.shape == (96, 8) and len(blocks) == 1
 
 
-def test_mbb_sum_fusion_equals_branch_sum():
-  """MBB 'sum' = x + shallow(x) + deep(x), with the branches applied on their own."""
-  from mambakd_jax.models.backbone3d import ShallowBranch
+def test_mbb_rejects_unknown_branch():
   v = random_voxels(5, n_per_sample=(24,), capacity=40, channels=8)
-  mk = dict(d_state=4, drop_path=0.0)
-  mbb = MultiBranchBlock(8, 1, 1, (8, 8, 8), 32, ("shallow", "deep"), "sum", shift=False, mamba=mk)
-  variables = mbb.init(jax.random.PRNGKey(1), v, False)
-  out, _ = mbb.apply(variables, v, False)
-  p, bs = variables["params"], variables["batch_stats"]
-  sh = ShallowBranch(8, 1, (8, 8, 8), 32, False, mk).apply({"params": p["shallow"]}, v, False)
-  dp, _ = LIONBlock(8, 1, (8, 8, 8), 32, (2, 2, 2), False, 0.5, mk).apply(
-      {"params": p["deep"], "batch_stats": bs["deep"]}, v, False)
-  m = np.asarray(v.mask)
-  expect = np.asarray(v.features) + np.asarray(sh.features) + np.asarray(dp.features)
-  np.testing.assert_allclose(np.asarray(out.features)[m], expect[m], atol=1e-5)
   with pytest.raises(ValueError, match="branches"):
-    MultiBranchBlock(8, 1, 1, (8, 8, 8), 32, ("wide",), "sum", mamba=mk).init(jax.random.PRNGKey(0), v, False)
+    MultiBranchBlock(8, 1, 1, (8, 8, 8), 32, ("wide",), "sum").init(jax.random.PRNGKey(0), v, False)
+  with pytest.raises(ValueError, match="fusion"):
+    MultiBranchBlock(8, 1, 1, (8, 8, 8), 32, ("deep",), "max").init(jax.random.PRNGKey(0), v, False)
 
 
 def test_backbone_rejects_bad_config():
@@ -256,17 +255,23 @@ def test_strided_sparse_conv_matches_dense_numpy():
     np.testing.assert_allclose(got[k], ref[k], atol=1e-5)
 
 
-def test_sparse_conv_encoder_shapes_and_padding_invariance():
+def test_sparse_conv_encoder_shapes_and_padding_layout_invariance():
   b = make_config("tiny").model.backbone3d
   b.type = "sparse_conv"
+  b.conv_channels = [8, 8]
+  b.conv_blocks = [1, 0]
+  b.conv_strides = [[1, 1, 1], [2, 1, 1]]
+  b.conv_out_channels = 8
+  b.conv_out_stride = [2, 1, 1]
   enc = SparseConvEncoder(b)
   v1 = random_voxels(8, capacity=100, channels=16)
-  v2 = random_voxels(8, capacity=180, channels=16, spread_rows=True)
-  variables = enc.init(jax.random.PRNGKey(0), v1, False)
-  f1, lv1, s1 = enc.apply(variables, v1, False, return_stats=True)
-  f2, lv2, _ = enc.apply(variables, v2, False, return_stats=True)
-  assert f1.spatial_shape == (2, 32, 32) and f1.num_channels == int(b.conv_out_channels)
-  assert len(lv1) == len(b.conv_channels) and int(s1["dropped_voxels"]) == 0
+  v2 = random_voxels(8, capacity=100, channels=16, spread_rows=True)  # padding rows interleaved
+  run = jax.jit(lambda vv: enc.init_with_output(jax.random.PRNGKey(0), vv, False, return_stats=True))
+  (f1, lv1, s1), _ = run(v1)
+  (f2, lv2, _), _ = run(v2)
+  assert f1.spatial_shape == (2, 32, 32) and f1.num_channels == 8
+  assert len(lv1) == 2 and lv1[1].spatial_shape == (4, 32, 32) and int(s1["dropped_voxels"]) == 0
+  assert np.all(np.asarray(f1.features)[~np.asarray(f1.mask)] == 0)
   assert_same_voxels(f1, f2, atol=1e-4)
   for a, c in zip(lv1, lv2):
     assert_same_voxels(a, c, atol=1e-4)

@@ -7,7 +7,6 @@ import optax
 
 from mambakd_jax.config import make_config
 from mambakd_jax.models.heads import CenterHead, build_head
-from mambakd_jax.models.heads import targets as tg
 from mambakd_jax.models.heads.center import raw_to_code
 from mambakd_jax.models.outputs import HeadOutput
 
@@ -22,7 +21,9 @@ def _head():
 
 HEAD = _head()
 BEV = jnp.asarray(np.random.default_rng(1).normal(size=(2, 16, 16, 8)), jnp.float32)
-_init = jax.jit(lambda k, x: HEAD.init(k, x, train=False))   # shared compile
+# Shared compiles.
+_init = jax.jit(lambda k, x: HEAD.init(k, x, train=False))
+_forward = jax.jit(lambda v, x: HEAD.apply(v, x, train=True, mutable=["batch_stats"])[0])
 
 
 def _gt():
@@ -113,7 +114,7 @@ def test_forward_shapes_and_topk():
   assert isinstance(build_head(cfg), CenterHead)
   head, bev = HEAD, BEV
   v = _init(jax.random.PRNGKey(0), bev)
-  out = jax.jit(lambda v, x: head.apply(v, x, train=False))(v, bev)
+  out = _forward(v, bev)
   q, k = head.max_detections, head.num_classes
   assert out.heatmap.shape == (2, 16, 16, k) and out.dense_boxes.shape == (2, 16, 16, 10)
   assert out.query_boxes.shape == (2, q, 10) and out.query_logits.shape == (2, q, k)
@@ -179,8 +180,7 @@ def test_tiny_center_head_overfits():
     params, stats, state, l = step(params, stats, state)
     losses.append(float(l))
   assert np.isfinite(losses).all() and np.mean(losses[-10:]) < losses[0] / 10
-  det = jax.jit(lambda p, s: head.decode(
-      head.apply({"params": p, "batch_stats": s}, bev, train=True, mutable=["batch_stats"])[0]))(params, stats)
+  det = jax.jit(head.decode)(_forward({"params": params, "batch_stats": stats}, bev))
   for g, c in zip(gt, lab):
     sel = np.nonzero(np.asarray(det.mask[0]) & (np.asarray(det.labels[0]) == c))[0]
     best = sel[np.argmax(np.asarray(det.scores[0])[sel])]

@@ -234,3 +234,31 @@ def test_query_kd_highest_iou_matching():
   none = losses.query_kd(jnp.asarray(tl), jnp.asarray(tc), jnp.asarray(sl), jnp.asarray(sc), idx,
                          jnp.zeros_like(matched))
   assert float(none["cls"]) == 0.0 and float(none["reg"]) == 0.0
+
+
+def test_center_kd_at_gt_cells():
+  rng = np.random.default_rng(6)
+  b, h, w, k, d, m = 2, 6, 7, 3, 10, 4
+  th, sh = rng.normal(size=(b, h, w, k)), rng.normal(size=(b, h, w, k))
+  td, sd = rng.normal(size=(b, h, w, d)), rng.normal(size=(b, h, w, d))
+  pcr, vs, stride = (-3.5, -3.0, -2.0, 3.5, 3.0, 2.0), (0.5, 0.5, 0.2), 2.0     # 1 m cells, 7 x 6
+  boxes = np.zeros((b, m, 9), np.float32)
+  boxes[..., 0] = rng.uniform(-4.5, 4.5, size=(b, m))     # some centres fall outside the grid
+  boxes[..., 1] = rng.uniform(-3.5, 3.5, size=(b, m))
+  gmask = rng.random((b, m)) < 0.8
+  cells, valid = losses.gt_centre_cells(jnp.asarray(boxes), jnp.asarray(gmask), h, w, pcr, vs, stride)
+  out = losses.center_kd(jnp.asarray(th), jnp.asarray(td), jnp.asarray(sh), jnp.asarray(sd), cells, valid)
+  sig = lambda x: 1 / (1 + np.exp(-x))
+  cls = reg = 0.0
+  n = 0
+  for bi in range(b):
+    for j in range(m):
+      ix, iy = int(math.floor(boxes[bi, j, 0] + 3.5)), int(math.floor(boxes[bi, j, 1] + 3.0))
+      if not gmask[bi, j] or not (0 <= ix < w and 0 <= iy < h):
+        continue
+      n += 1
+      cls += np.mean((sig(sh[bi, iy, ix]) - sig(th[bi, iy, ix])) ** 2)
+      reg += np.mean((sd[bi, iy, ix] - td[bi, iy, ix]) ** 2)
+  assert int(out["num_matched"]) == n and n > 0
+  np.testing.assert_allclose(float(out["cls"]), cls / n, rtol=1e-4)
+  np.testing.assert_allclose(float(out["reg"]), reg / n, rtol=1e-4)

@@ -41,8 +41,11 @@ def test_distillation_explained_executes(tmp_path, monkeypatch):
   assert os.path.isfile(tmp_path / "work" / "box_aware_selection.png")
 
 
+@pytest.mark.slow
 def test_quickstart_executes(tmp_path, monkeypatch):
+  """Trains a tiny teacher and distils a student: compile-bound, minutes on a 2-core CPU."""
   nb, seconds = _execute("quickstart.ipynb", tmp_path, 1200, monkeypatch)
+  print(f"quickstart executed in {seconds:.0f} s")
   text = _outputs(nb)
   assert "teacher:" in text and "student:" in text and "mAP" in text
   assert os.path.isfile(tmp_path / "work" / "bev_student.png")

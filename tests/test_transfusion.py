@@ -28,7 +28,10 @@ def _head(**kw):
 
 HEAD = _head()
 BEV = jnp.asarray(np.random.default_rng(0).normal(size=(2, 16, 16, 16)), jnp.float32)
-_init = jax.jit(lambda k, x: HEAD.init(k, x, train=False))   # shared compile for every test below
+# Shared compiles for the tests below.
+_init = jax.jit(lambda k, x: HEAD.init(k, x, train=False))
+_forward = jax.jit(lambda v, x: HEAD.apply(v, x, train=True, mutable=["batch_stats"])[0])
+_decode = jax.jit(HEAD.decode)
 
 
 # ----------------------------------------------------------------------------- targets
@@ -128,7 +131,7 @@ def test_hungarian_no_columns():
 def test_forward_shapes_and_query_invariants():
   head, bev = HEAD, BEV
   v = _init(jax.random.PRNGKey(0), bev)
-  out = jax.jit(lambda v, x: head.apply(v, x, train=False))(v, bev)
+  out = _forward(v, bev)
   q, k = head.num_proposals, head.num_classes
   assert out.heatmap.shape == (2, 16, 16, k) and out.query_logits.shape == (2, q, k)
   assert out.query_boxes.shape == (2, q, 10) and out.query_iou.shape == (2, q)
@@ -159,14 +162,15 @@ def test_local_cross_attention_ignores_cells_outside_the_window():
   win_index = jnp.asarray(wy * w + wx, jnp.int32)
   win_mask = jnp.ones(win_index.shape, bool).at[0, 1, 8].set(False)  # drop one key of query 1
   v = layer.init(jax.random.PRNGKey(0), q, q, keys, kpos, win_index, win_mask)
-  base = np.asarray(layer.apply(v, q, q, keys, kpos, win_index, win_mask))
+  apply = jax.jit(layer.apply)
+  base = np.asarray(apply(v, q, q, keys, kpos, win_index, win_mask))
   changed = keys.copy()
   outside = np.setdiff1d(np.arange(h * w), np.asarray(win_index).ravel())
   changed[0, outside] += 10.0
   changed[0, int(win_index[0, 1, 8])] -= 7.0  # the masked key
-  np.testing.assert_allclose(np.asarray(layer.apply(v, q, q, changed, kpos, win_index, win_mask)), base, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(apply(v, q, q, changed, kpos, win_index, win_mask)), base, atol=1e-5)
   changed[0, int(win_index[0, 0, 4])] += 1.0  # a key inside query 0's window changes only query 0
-  moved = np.asarray(layer.apply(v, q, q, changed, kpos, win_index, win_mask))
+  moved = np.asarray(apply(v, q, q, changed, kpos, win_index, win_mask))
   assert np.abs(moved[0, 0] - base[0, 0]).max() > 1e-4
   np.testing.assert_allclose(moved[0, 1], base[0, 1], atol=1e-5)
 
@@ -284,8 +288,7 @@ def test_tiny_head_overfits_two_boxes():
     losses.append(float(l))
   losses = np.asarray(losses)
   assert np.isfinite(losses).all() and losses[-10:].mean() < losses[0] / 10
-  det = jax.jit(lambda p, s: head.decode(
-      head.apply({"params": p, "batch_stats": s}, bev, train=True, mutable=["batch_stats"])[0]))(params, stats)
+  det = _decode(_forward({"params": params, "batch_stats": stats}, bev))
   for g, c in zip(gt[0, :2], lab[0, :2]):
     sel = np.nonzero(np.asarray(det.mask[0]) & (np.asarray(det.labels[0]) == c))[0]
     best = sel[np.argmax(np.asarray(det.scores[0])[sel])]

@@ -89,7 +89,7 @@ class Detector:
 
     Returns a dict of numpy arrays over the n kept detections (valid, score >= score_thresh,
     descending score): boxes (n, 9) (x, y, z_centre, dx, dy, dz, yaw, vx, vy), scores (n,),
-    labels (n,) int, names (list of n class names).
+    labels (n,) int, names (list of n class names), num_points (points fed to the model).
     """
     t0 = time.perf_counter()
     inp = self.preprocess(points, intensity_scale)

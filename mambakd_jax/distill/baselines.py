@@ -13,7 +13,9 @@ Uniform API (what `distill/step.py` calls):
 
 `student_out` / `teacher_out` are `DetectorOutput`s; `batch` is the dict of `data/batch.py` (only
 `gt_boxes`, `gt_labels`, `gt_mask` are read). The registry `BASELINES` maps each method name to its
-module class; `make_baseline` builds it from `config.distill.baseline` knobs.
+module class; `make_baseline` builds it from `config.distill.baseline` knobs. `init_baseline` and
+`make_baseline_distill_step` are the training glue (state.params = {"detector", "kd"}); SparseKD's
+teacher-guided init (`sparsekd_init`) and label KD (`label_kd_thresh` of the step) live here too.
 
 BEV maps are `(B, H, W, C)` covering `config.data.point_cloud_range` (cell size = range / size, so
 any map resolution works). Facts about each method come from /work/shared/notes/kd-baselines.md.

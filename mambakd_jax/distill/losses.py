@@ -12,10 +12,11 @@ voxel diffusion generates different voxels. The loss is 0 (not NaN) when I_commo
 Head KD (L_KD^head = w_cls L_cls + w_reg L_reg + w_hm L_hm, weights `config.distill.head_weights`):
   * hm: mean squared difference of the sigmoid heatmaps (dense, every cell and class);
   * cls / reg: each student proposal is matched to the teacher proposal of highest rotated BEV IoU
-    (TransFusion; pairs with IoU <= `min_iou` are ignored), or to the teacher query at the same index
-    (CenterHead, whose queries sit at the GT centres: `matching="index"`, mask = GT mask); cls is the
-    mean squared difference of the class sigmoids, reg the mean squared difference of the box codes
-    (each averaged over matched queries and channels). Teacher terms carry no gradient.
+    (TransFusion; pairs with IoU <= `min_iou` are ignored); cls is the mean squared difference of the
+    class sigmoids, reg the mean squared difference of the 10-d box codes (each averaged over matched
+    queries and channels);
+  * CenterHead (`center_kd`): the same two terms read from the dense class / regression maps at the
+    GT-centre cells. Teacher terms carry no gradient.
 """
 
 from __future__ import annotations
@@ -179,3 +180,37 @@ def query_kd(teacher_logits: jax.Array, teacher_codes: jax.Array, student_logits
   reg_sq = jnp.mean(jnp.square(student_codes.astype(jnp.float32) - tc), -1)
   return {"cls": jnp.sum(cls_sq * m) / n, "reg": jnp.sum(reg_sq * m) / n,
           "num_matched": jnp.sum(matched.astype(jnp.int32))}
+
+
+def gt_centre_cells(gt_boxes: jax.Array, gt_mask: jax.Array, height: int, width: int,
+                    point_cloud_range: Sequence[float], voxel_size: Sequence[float], stride: float
+                    ) -> Tuple[jax.Array, jax.Array]:
+  """Flat BEV cell y * W + x of each GT centre (B, M) int32 and its validity (GT mask and inside the grid)."""
+  sx, sy = float(voxel_size[0]) * stride, float(voxel_size[1]) * stride
+  ix = jnp.floor((gt_boxes[..., 0] - point_cloud_range[0]) / sx).astype(jnp.int32)
+  iy = jnp.floor((gt_boxes[..., 1] - point_cloud_range[1]) / sy).astype(jnp.int32)
+  ok = gt_mask & (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
+  return jnp.where(ok, iy * width + ix, 0), ok
+
+
+def center_kd(teacher_heatmap: jax.Array, teacher_dense: jax.Array, student_heatmap: jax.Array,
+              student_dense: jax.Array, cells: jax.Array, valid: jax.Array) -> Dict[str, jax.Array]:
+  """CenterHead cls / reg KD at the GT-centre cells.
+
+  heatmaps (B, H, W, K) logits, dense (B, H, W, D) regression maps, cells / valid (B, M).
+  cls: mean over classes of (sigmoid(s) - sigmoid(t))^2; reg: mean over D of (s - t)^2; both averaged
+  over valid GT centres (0 when none).
+  """
+  if teacher_heatmap.shape != student_heatmap.shape or teacher_dense.shape != student_dense.shape:
+    raise ValueError(f"CenterHead map shapes differ: {teacher_heatmap.shape}/{teacher_dense.shape} vs "
+                     f"{student_heatmap.shape}/{student_dense.shape}")
+  b, h, w, k = teacher_heatmap.shape
+  gather = lambda x: jnp.take_along_axis(x.reshape(b, h * w, x.shape[-1]).astype(jnp.float32),
+                                         cells[..., None], axis=1)
+  tl, td = gather(jax.lax.stop_gradient(teacher_heatmap)), gather(jax.lax.stop_gradient(teacher_dense))
+  sl, sd = gather(student_heatmap), gather(student_dense)
+  m = valid.astype(jnp.float32)
+  n = jnp.maximum(jnp.sum(m), 1.0)
+  cls = jnp.sum(jnp.mean(jnp.square(jax.nn.sigmoid(sl) - jax.nn.sigmoid(tl)), -1) * m) / n
+  reg = jnp.sum(jnp.mean(jnp.square(sd - td), -1) * m) / n
+  return {"cls": cls, "reg": reg, "num_matched": jnp.sum(valid.astype(jnp.int32))}

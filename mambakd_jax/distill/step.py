@@ -80,14 +80,18 @@ def kd_losses(spec: DistillSpec, projector, projector_params, teacher_out: Detec
                                             spec.point_cloud_range, spec.box_aware)
   th, sh = teacher_out.head, student_out.head
   hm = kdl.heatmap_kd(th.heatmap, sh.heatmap)
-  from mambakd_jax.models.heads.targets import decode_boxes
-  dec = lambda codes: decode_boxes(codes, spec.point_cloud_range, spec.voxel_size, spec.head_stride)
-  s_mask = None
-  if spec.head_type == "center" and sh.query_boxes.shape[1] == batch["gt_mask"].shape[1]:
-    # CenterHead: the student's queries sit at the GT centres in train mode; padded GT rows are ignored.
-    s_mask = batch["gt_mask"]
-  idx, matched, _ = kdl.match_by_iou(dec(th.query_boxes), dec(sh.query_boxes), None, s_mask, spec.min_iou)
-  q = kdl.query_kd(th.query_logits, th.query_boxes, sh.query_logits, sh.query_boxes, idx, matched)
+  if spec.head_type == "center" and getattr(th, "dense_boxes", None) is not None:
+    # CenterHead: class and regression maps compared at the GT-centre cells.
+    _, h, w, _ = th.heatmap.shape
+    cells, valid = kdl.gt_centre_cells(batch["gt_boxes"], batch["gt_mask"], h, w, spec.point_cloud_range,
+                                       spec.voxel_size, spec.head_stride)
+    q = kdl.center_kd(th.heatmap, th.dense_boxes, sh.heatmap, sh.dense_boxes, cells, valid)
+  else:
+    # TransFusion: each student proposal vs the teacher proposal of highest BEV IoU.
+    from mambakd_jax.models.heads.targets import decode_boxes
+    dec = lambda codes: decode_boxes(codes, spec.point_cloud_range, spec.voxel_size, spec.head_stride)
+    idx, matched, _ = kdl.match_by_iou(dec(th.query_boxes), dec(sh.query_boxes), None, None, spec.min_iou)
+    q = kdl.query_kd(th.query_logits, th.query_boxes, sh.query_logits, sh.query_boxes, idx, matched)
   w = dict(spec.head_weights)
   head = w.get("cls", 1.0) * q["cls"] + w.get("reg", 1.0) * q["reg"] + w.get("hm", 1.0) * hm
   return {"kd_feat": feat, "kd_num_common": n_common, "kd_hm": hm, "kd_cls": q["cls"], "kd_reg": q["reg"],

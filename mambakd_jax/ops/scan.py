@@ -40,7 +40,7 @@ import jax.numpy as jnp
 
 METHODS = ("auto", "sequential", "associative", "fused")
 _ASSOC_CHUNK = 128
-_FUSED_CHUNK = 256
+_FUSED_CHUNK = 128
 
 Array = jax.Array
 
@@ -194,13 +194,13 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
     decay = jnp.exp(dt_t[:, None, :] * a_t)
     h_t = decay * h_prev + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
     g = g + c_t[:, :, None] * dy_t[:, None, :]
-    dc_t = jnp.einsum("bnd,bd->bn", h_t, dy_t)
+    dc_t = jnp.sum(h_t * dy_t[:, None, :], axis=2)
     q = g * h_prev * decay
-    gb = jnp.einsum("bnd,bn->bd", g, b_t)
-    ddt_t = jnp.einsum("bnd,nd->bd", q, a_t) + u_t * gb
+    gb = jnp.sum(g * b_t[:, :, None], axis=1)
+    ddt_t = jnp.sum(q * a_t, axis=1) + u_t * gb
     du_t = dt_t * gb
-    db_t = jnp.einsum("bnd,bd->bn", g, dt_t * u_t)
-    da_acc = da_acc + jnp.einsum("bnd,bd->nd", q, dt_t)
+    db_t = jnp.sum(g * (dt_t * u_t)[:, None, :], axis=2)
+    da_acc = da_acc + q * dt_t[:, None, :]  # summed over batch once, after the scan
     return (decay * g, da_acc), (du_t, ddt_t, db_t, dc_t)
 
   def chunk_bwd(carry, inputs):
@@ -210,10 +210,10 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
                         reverse=not reverse)
 
   xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C, dy))
-  carry0 = (jnp.zeros((b, n, d), u.dtype), jnp.zeros((n, d), u.dtype))
+  carry0 = (jnp.zeros((b, n, d), u.dtype), jnp.zeros((b, n, d), u.dtype))
   (_, da), grads = jax.lax.scan(chunk_bwd, carry0, xs + (h_in,), reverse=not reverse)
   du, ddt, db, dc = (_from_chunks(g, length) for g in grads)
-  return du, ddt, da.T, db, dc
+  return du, ddt, jnp.sum(da, axis=0).T, db, dc
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(5, 6))
