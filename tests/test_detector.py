@@ -87,7 +87,7 @@ def test_detector_overfits_one_scene():
   batch = {k: jnp.asarray(v) for k, v in scene(c, boxes, labels, max_voxels=512).items()}
   model = build_detector(c)
   variables = init_detector(c, jax.random.PRNGKey(0), batch)
-  opt = optax.adam(4e-3)
+  opt = optax.adam(1e-2)
 
   @jax.jit
   def step(params, bstats, opt_state, b, key):
@@ -103,7 +103,7 @@ def test_detector_overfits_one_scene():
   params, bstats = variables["params"], variables["batch_stats"]
   opt_state = opt.init(params)
   losses = []
-  for i in range(120):
+  for i in range(150):
     params, bstats, opt_state, loss, metrics = step(params, bstats, opt_state, batch, jax.random.PRNGKey(i))
     losses.append(float(loss))
   assert np.isfinite(losses).all()

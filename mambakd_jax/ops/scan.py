@@ -147,14 +147,6 @@ def _time_major(*xs):
   return tuple(jnp.swapaxes(x, 0, 1) for x in xs)
 
 
-def _fused_primal(u, dt, A, B, C, reverse):
-  """Flat lax.scan, state (b, n, d). u, dt (b, L, d); B, C (b, L, n); A (d, n) -> (b, L, d)."""
-  b, _, d = u.shape
-  h0 = jnp.zeros((b, A.shape[1], d), u.dtype)
-  _, ys = jax.lax.scan(_fused_step(A.T), h0, _time_major(u, dt, B, C), reverse=reverse)
-  return jnp.swapaxes(ys, 0, 1)
-
-
 def _fused_fwd(u, dt, A, B, C, reverse, chunk):
   """Forward under autodiff: same y, plus the state entering each chunk (nc, b, n, d)."""
   b, length, d = u.shape
@@ -216,32 +208,82 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
   return du, ddt, jnp.sum(da, axis=0).T, db, dc
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(5, 6))
-def _fused_core(u, dt, A, B, C, reverse, chunk):
-  return _fused_primal(u, dt, A, B, C, reverse)
+def _prep_dt(delta, delta_bias, keep, softplus):
+  """dt = delta (+ bias) (-> softplus), zeroed where keep == 0. keep (b, L) float 0/1 or None."""
+  dt = delta if delta_bias is None else delta + delta_bias
+  if softplus:
+    dt = jax.nn.softplus(dt)
+  return dt if keep is None else dt * keep[..., None]
 
 
-def _fused_core_fwd(u, dt, A, B, C, reverse, chunk):
-  y, h_in = _fused_fwd(u, dt, A, B, C, reverse, chunk)
-  return y, (u, dt, A, B, C, h_in)
+def _epilogue(y, u, D, z, keep):
+  """(y + D u) * silu(z), zeroed where keep == 0."""
+  if D is not None:
+    y = y + u * D
+  if z is not None:
+    y = y * jax.nn.silu(z)
+  return y if keep is None else y * keep[..., None]
 
 
-def _fused_core_bwd(reverse, chunk, res, dy):
-  u, dt, A, B, C, h_in = res
-  return _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk)
+def _fused_full_primal(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse):
+  """The whole op in one fori_loop over L on the channel-last arrays (no transposes, no
+  separate passes): per step the dt preparation, state update, readout and epilogue."""
+  b, length, d = u.shape
+  a_t = A.T
+
+  def at(x, t):
+    return None if x is None else jax.lax.dynamic_index_in_dim(x, t, 1, keepdims=False)
+
+  def body(i, carry):
+    h, y = carry
+    t = length - 1 - i if reverse else i
+    u_t, b_t, c_t = at(u, t), at(B, t), at(C, t)
+    k_t = at(keep, t)  # (b,) or None
+    k_t = None if k_t is None else k_t[:, None]
+    dt_t = _prep_dt(at(delta, t), delta_bias, None, softplus)
+    if k_t is not None:
+      dt_t = dt_t * k_t
+    h = jnp.exp(dt_t[:, None, :] * a_t) * h + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
+    y_t = _epilogue(jnp.einsum("bnd,bn->bd", h, c_t), u_t, D, at(z, t), None)
+    if k_t is not None:
+      y_t = y_t * k_t
+    return h, jax.lax.dynamic_update_index_in_dim(y, y_t, t, 1)
+
+  h0 = jnp.zeros((b, A.shape[1], d), u.dtype)
+  _, y = jax.lax.fori_loop(0, length, body, (h0, jnp.zeros_like(u)))
+  return y
 
 
-_fused_core.defvjp(_fused_core_fwd, _fused_core_bwd)
+@partial(jax.custom_vjp, nondiff_argnums=(9, 10, 11))
+def _fused_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
+  return _fused_full_primal(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse)
+
+
+def _fused_full_fwd(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
+  dt = _prep_dt(delta, delta_bias, keep, softplus)
+  y_core, h_in = _fused_fwd(u, dt, A, B, C, reverse, chunk)
+  out = _epilogue(y_core, u, D, z, keep)
+  return out, (u, delta, A, B, C, D, z, delta_bias, keep, y_core, h_in)
+
+
+def _fused_full_bwd(softplus, reverse, chunk, res, g_out):
+  u, delta, A, B, C, D, z, delta_bias, keep, y_core, h_in = res
+  _, epi_vjp = jax.vjp(lambda y, u_, d_, z_: _epilogue(y, u_, d_, z_, keep), y_core, u, D, z)
+  dy, du_epi, d_d, d_z = epi_vjp(g_out)
+  dt, prep_vjp = jax.vjp(lambda de, bi: _prep_dt(de, bi, keep, softplus), delta, delta_bias)
+  du, ddt, d_a, d_b, d_c = _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk)
+  d_delta, d_bias = prep_vjp(ddt)
+  d_keep = None if keep is None else jnp.zeros_like(keep)
+  return du + du_epi, d_delta, d_a, d_b, d_c, d_d, d_z, d_bias, d_keep
+
+
+_fused_full.defvjp(_fused_full_fwd, _fused_full_bwd)
 
 
 def _scan_fused(u, dt, A, B, C, reverse, chunk=_FUSED_CHUNK):
-  """CPU-tuned recurrence. Same shapes as `_scan_sequential`.
-
-  Forward: one flat `lax.scan` with the (b, n, d) state. Reverse mode uses a custom VJP: the
-  forward keeps only the state entering each chunk of `chunk` steps, the backward recomputes a
-  chunk's states and runs the hand-written adjoint recurrence (memory O(b*(L/chunk + chunk)*d*n)).
-  """
-  return _fused_core(u, dt, A, B, C, reverse, min(chunk, u.shape[1]))
+  """The bare "fused" recurrence (dt already prepared). Same shapes as `_scan_sequential`."""
+  return _fused_full(u, dt, A, B, C, None, None, None, None, False, reverse,
+                     min(chunk, u.shape[1]))
 
 
 def _combine(left, right):
@@ -310,14 +352,19 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
   if u.shape[1] == 0:
     return jnp.zeros_like(u)
   cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
+  if method == "fused":
+    cast = lambda x: None if x is None else x.astype(cdt)
+    keep = None if mask is None else mask.astype(cdt)
+    y = _fused_full(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
+                    cast(delta_bias), keep, bool(delta_softplus), bool(reverse),
+                    min(_FUSED_CHUNK, u.shape[1]))
+    return y.astype(u.dtype)
   dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
   uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)
   if method == "sequential":
     y = _scan_sequential(uc, dt, a, bc, cc, reverse)
-  elif method == "associative":
-    y = _scan_associative(uc, dt, a, bc, cc, reverse)
   else:
-    y = _scan_fused(uc, dt, a, bc, cc, reverse)
+    y = _scan_associative(uc, dt, a, bc, cc, reverse)
   if D is not None:
     y = y + uc * D.astype(cdt)
   if z is not None:
