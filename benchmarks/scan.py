@@ -1,15 +1,15 @@
 """Benchmark of the selective-scan methods (a script, not a test).
 
-  python benchmarks/scan.py                       # B=8, L in (4096, 1024), D=256, N=16, fwd + fwd/bwd
+  python benchmarks/scan.py      # B=8, L in (4096, 1024), D=256, N=16, fwd and fwd+bwd
   python benchmarks/scan.py --modes fwd --lengths 4096
 
 Every (length, mode, method) runs in its own subprocess so that the process peak RSS
 (`resource.getrusage(...).ru_maxrss`) belongs to that method alone; XLA's own temp-buffer size
 (`compiled.memory_analysis().temp_size_in_bytes`) is reported too. Times are after a warm-up
 (compile + one run): min and median wall clock over the repeats, and the min process CPU time
-(all threads; less sensitive than wall time to other processes sharing the cores). The "floor" row is the
-memory-traffic floor of a fused forward scan: bytes of u, delta, B, C read + y written, divided
-by the copy bandwidth measured here. The table goes to stdout and to --out.
+(all threads; less sensitive than wall time to other processes sharing the cores). The "floor"
+row is the memory-traffic floor of a fused forward scan: bytes of u, delta, B, C read + y
+written, divided by the copy bandwidth measured here. The table goes to stdout and to --out.
 """
 
 from __future__ import annotations

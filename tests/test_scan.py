@@ -60,7 +60,8 @@ def make_inputs(rng, batch, length, d_inner, d_state, dtype=np.float32, with_mas
 
 options = st.fixed_dictionaries({
     "batch": st.integers(1, 2), "length": st.sampled_from([1, 2, 7, 19]),
-    "d_inner": st.sampled_from([1, 3]), "d_state": st.sampled_from([1, 4]), "use_D": st.booleans(), "use_z": st.booleans(),
+    "d_inner": st.sampled_from([1, 3]), "d_state": st.sampled_from([1, 4]),
+    "use_D": st.booleans(), "use_z": st.booleans(),
     "use_bias": st.booleans(), "softplus": st.booleans(), "reverse": st.booleans(),
     "use_mask": st.booleans(), "seed": st.integers(0, 2**31 - 1)})
 
@@ -182,7 +183,8 @@ def test_gradients_of_all_inputs_match_sequential(reverse):
                        **dict(zip(names, args)))
     return jnp.sum(jnp.sin(y))
 
-  ref = jax.jit(jax.grad(partial(loss, "sequential"), argnums=tuple(range(8))))(*[x[k] for k in names])
+  args = [x[k] for k in names]
+  ref = jax.jit(jax.grad(partial(loss, "sequential"), argnums=tuple(range(8))))(*args)
   for method in ("associative", "fused"):
     g = jax.jit(jax.grad(partial(loss, method), argnums=tuple(range(8))))(*[x[k] for k in names])
     for k, a, b in zip(names, ref, g):

@@ -18,7 +18,7 @@ import optax
 from mambakd_jax.distill import losses as kdl
 from mambakd_jax.models.outputs import DetectorOutput
 from mambakd_jax.ops.voxels import SparseVoxels
-from mambakd_jax.train.state import TrainState
+from mambakd_jax.train.state import TrainState, global_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,8 +127,8 @@ def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
     new = state.apply_gradients_if_finite(grads, loss, bs, rng)
     metrics = dict(gt_metrics)
     metrics.update(kd)
-    metrics.update(loss=loss, loss_gt=l_gt, grad_norm=optax.global_norm(grads),
-                   grad_norm_projector=optax.global_norm(grads["projector"]),
+    metrics.update(loss=loss, loss_gt=l_gt, grad_norm=global_norm(grads),
+                   grad_norm_projector=global_norm(grads["projector"]),
                    nonfinite_in_row=new.nonfinite_in_row, nonfinite_total=new.nonfinite_total)
     if lr_fn is not None:
       metrics["lr"] = lr_fn(state.step)

@@ -12,8 +12,10 @@ D, delta_bias (d_inner,); mask (batch, L) bool. Returns y (batch, L, d_inner) in
 The recurrence runs in float32 (float64 when the inputs are float64).
 
 Masked positions (mask False) are inert: their step has decay 1 and input 0, so the state passes
-through them unchanged, and their outputs are 0. `reverse=True` runs the recurrence from the end
-of the sequence (h_t depends on t..L-1), with no flipped copies of the inputs.
+through them unchanged, and their outputs are 0 (any finite values may sit there; non-finite ones
+are not guaranteed to be masked away, so sanitise them first, as `MambaBlock` does).
+`reverse=True` runs the recurrence from the end of the sequence (h_t depends on t..L-1), with no
+flipped copies of the inputs.
 
 Methods:
   "sequential"  plain `lax.scan` over L with a (batch, d_inner, d_state) carry: the reference.
@@ -21,7 +23,9 @@ Methods:
                 steps, the state carried across chunks by an outer `lax.scan`; each chunk is
                 rematerialised under autodiff, so memory stays O(batch*chunk*d_inner*d_state).
                 The right form for GPU/TPU.
-  "fused"       CPU variant: one flat `lax.scan` with the discretisation fused into the step, the
+  "fused"       CPU variant: the whole op (dt bias/softplus/mask, discretisation, state update,
+                readout, D skip, silu(z) gate) in one `fori_loop` over L that slices the
+                channel-last arrays in place (no transposes, no extra passes over B*L*D), the
                 state laid out (batch, d_state, d_inner) so the minor axis is the wide,
                 contiguous one, and the readout C_t.h_t a batched dot. Its reverse-mode
                 gradient is a custom VJP (hand-written adjoint recurrence) that stores one
@@ -141,10 +145,6 @@ def _fused_step(a_t):
     h = jnp.exp(dt_t[:, None, :] * a_t) * h + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
     return h, jnp.einsum("bnd,bn->bd", h, c_t)
   return step
-
-
-def _time_major(*xs):
-  return tuple(jnp.swapaxes(x, 0, 1) for x in xs)
 
 
 def _fused_fwd(u, dt, A, B, C, reverse, chunk):

@@ -26,7 +26,7 @@ from mambakd_jax.train import logging as tlog
 from mambakd_jax.train import sharding
 from mambakd_jax.train.checkpoint import Checkpointer
 from mambakd_jax.train.optim import make_optimizer, onecycle_lr
-from mambakd_jax.train.state import TrainState
+from mambakd_jax.train.state import TrainState, global_norm
 
 RNG_NAMES = ("dropout", "drop_path")
 
@@ -98,7 +98,7 @@ def make_train_step(fns: ModelFns, lr_fn: Optional[Callable] = None) -> Callable
     (loss, (metrics, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
     new = state.apply_gradients_if_finite(grads, loss, bs, rng)
     metrics = dict(metrics)
-    metrics.update(loss=loss, grad_norm=optax.global_norm(grads), nonfinite_in_row=new.nonfinite_in_row,
+    metrics.update(loss=loss, grad_norm=global_norm(grads), nonfinite_in_row=new.nonfinite_in_row,
                    nonfinite_total=new.nonfinite_total)
     if lr_fn is not None:
       metrics["lr"] = lr_fn(state.step)

@@ -18,11 +18,13 @@ s = 0, i.e. LR/div and beta1 = moms[0]), matching OpenPCDet which calls `lr_sche
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 _NO_DECAY_LEAVES = ("bias", "scale", "D", "A_log")
 
@@ -95,51 +97,64 @@ def weight_decay_mask(params: Any) -> Any:
   return jax.tree_util.tree_map_with_path(lambda p, _: not no_weight_decay(p), params)
 
 
-def _scale_by_adam_dynamic_b1(b1_fn: Callable[[jax.Array], jax.Array], b2: float,
-                              eps: float) -> optax.GradientTransformation:
-  """Adam moments with a per-step beta1 (bias-corrected with the current beta1, like torch)."""
+class AdamOneCycleState(NamedTuple):
+  """count: () int32 updates applied; mu, nu: (P,) Adam moments of all parameters, flattened."""
+  count: jax.Array
+  mu: jax.Array
+  nu: jax.Array
 
-  def init_fn(params):
-    zeros = jax.tree.map(jnp.zeros_like, params)
-    return optax.ScaleByAdamState(count=jnp.zeros([], jnp.int32), mu=zeros,
-                                  nu=jax.tree.map(jnp.zeros_like, params))
 
-  def update_fn(updates, state, params=None):
-    del params
-    b1 = b1_fn(state.count)
-    count = state.count + 1
-    mu = jax.tree.map(lambda m, g: b1 * m + (1.0 - b1) * g, state.mu, updates)
-    nu = jax.tree.map(lambda v, g: b2 * v + (1.0 - b2) * jnp.square(g), state.nu, updates)
-    c = count.astype(jnp.float32)
-    bc1 = 1.0 - jnp.power(b1, c)
-    bc2 = 1.0 - jnp.power(b2, c)
-    out = jax.tree.map(lambda m, v: (m / bc1) / (jnp.sqrt(v / bc2) + eps), mu, nu)
-    return out, optax.ScaleByAdamState(count=count, mu=mu, nu=nu)
-
-  return optax.GradientTransformation(init_fn, update_fn)
+def _decay_vector(params: Any) -> np.ndarray:
+  """(P,) float32 constant: 1 where weight decay applies, in `ravel_pytree` order."""
+  leaves = jax.tree_util.tree_leaves_with_path(params)
+  parts = [np.full((int(np.prod(np.shape(x))),), 0.0 if no_weight_decay(path) else 1.0, np.float32)
+           for path, x in leaves]
+  return np.concatenate(parts) if parts else np.zeros((0,), np.float32)
 
 
 def adam_onecycle(total_steps: int, lr: float = 0.003, weight_decay: float = 0.05,
                   betas: Sequence[float] = (0.9, 0.99), moms: Sequence[float] = (0.95, 0.85),
                   pct_start: float = 0.4, div_factor: float = 10.0, grad_clip: float = 35.0,
                   eps: float = 1e-8) -> optax.GradientTransformation:
-  """The full adam_onecycle chain: clip -> Adam(beta1 schedule) -> decoupled wd (masked) -> -lr(step).
+  """The full adam_onecycle update: clip -> Adam(beta1 schedule) -> decoupled wd (masked) -> -lr(step).
 
+  All parameters are handled as one flattened vector (`ravel_pytree`), so the compiled update is a
+  handful of vector ops instead of a dozen per parameter leaf (this keeps the jitted train step small).
   `betas[0]` is unused (the momentum schedule replaces beta1, as in fastai's OptimWrapper); betas[1] is
-  beta2. `grad_clip <= 0` disables clipping.
+  beta2. `grad_clip <= 0` disables clipping. Bias correction uses the current beta1, as torch.optim.Adam
+  does when its betas are changed every step.
   """
   if lr <= 0 or weight_decay < 0:
     raise ValueError(f"lr must be > 0 and weight_decay >= 0, got lr={lr}, weight_decay={weight_decay}")
-  b1_fn = lambda c: onecycle_momentum(c, total_steps, moms, pct_start)
-  lr_fn = lambda c: -onecycle_lr(c, total_steps, lr, div_factor, pct_start)
-  parts = []
-  if grad_clip and grad_clip > 0:
-    parts.append(optax.clip_by_global_norm(float(grad_clip)))
-  parts.append(_scale_by_adam_dynamic_b1(b1_fn, float(betas[1]), eps))
-  if weight_decay > 0:
-    parts.append(optax.add_decayed_weights(weight_decay, mask=weight_decay_mask))
-  parts.append(optax.scale_by_schedule(lr_fn))
-  return optax.chain(*parts)
+  onecycle_lr(0, total_steps, lr, div_factor, pct_start)   # validates total_steps / pct_start
+  b2 = float(betas[1])
+  clip = float(grad_clip) if grad_clip and grad_clip > 0 else None
+
+  def init_fn(params):
+    flat, _ = ravel_pytree(params)
+    return AdamOneCycleState(count=jnp.zeros([], jnp.int32), mu=jnp.zeros_like(flat), nu=jnp.zeros_like(flat))
+
+  def update_fn(grads, state, params=None):
+    if params is None:
+      raise ValueError("adam_onecycle needs `params` in update() (decoupled weight decay)")
+    g, unravel = ravel_pytree(grads)
+    p, _ = ravel_pytree(params)
+    g = g.astype(jnp.float32)
+    if clip is not None:
+      norm = jnp.sqrt(jnp.sum(jnp.square(g)))
+      g = jnp.where(norm > clip, g * (clip / jnp.maximum(norm, 1e-30)), g)
+    b1 = onecycle_momentum(state.count, total_steps, moms, pct_start)
+    cur_lr = onecycle_lr(state.count, total_steps, lr, div_factor, pct_start)
+    count = state.count + 1
+    mu = b1 * state.mu + (1.0 - b1) * g
+    nu = b2 * state.nu + (1.0 - b2) * jnp.square(g)
+    c = count.astype(jnp.float32)
+    step = (mu / (1.0 - jnp.power(b1, c))) / (jnp.sqrt(nu / (1.0 - jnp.power(b2, c))) + eps)
+    if weight_decay > 0:
+      step = step + weight_decay * jnp.asarray(_decay_vector(params)) * p
+    return unravel((-cur_lr * step).astype(p.dtype)), AdamOneCycleState(count=count, mu=mu, nu=nu)
+
+  return optax.GradientTransformation(init_fn, update_fn)
 
 
 def make_optimizer(train_config, total_steps: int) -> optax.GradientTransformation:

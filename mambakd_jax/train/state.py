@@ -8,6 +8,13 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
+
+
+def global_norm(tree: Any) -> jax.Array:
+  """L2 norm of all leaves together, via one flattened vector (a single reduction when jitted)."""
+  flat, _ = ravel_pytree(tree)
+  return jnp.sqrt(jnp.sum(jnp.square(flat.astype(jnp.float32))))
 
 
 @struct.dataclass
@@ -55,18 +62,17 @@ class TrainState:
 
     The step counter and RNG advance either way so that a resumed run consumes the same data and keys.
     """
-    finite = jnp.isfinite(loss)
-    for g in jax.tree.leaves(grads):
-      finite = finite & jnp.all(jnp.isfinite(g))
-    # Replace non-finite gradients before the update so the discarded branch cannot poison anything.
-    safe = jax.tree.map(lambda g: jnp.where(finite, g, jnp.zeros_like(g)), grads)
-    updates, opt_state = self.tx.update(safe, self.opt_state, self.params)
+    # A NaN / Inf anywhere makes the global norm non-finite: one reduction instead of one per leaf.
+    finite = jnp.isfinite(loss) & jnp.isfinite(global_norm(grads))
+    updates, opt_state = self.tx.update(grads, self.opt_state, self.params)
+    # Skipped step: zero update (p + 0 == p) and the previous optimizer state.
+    updates = jax.tree.map(lambda u: jnp.where(finite, u, jnp.zeros((), u.dtype)), updates)
     params = optax.apply_updates(self.params, updates)
     pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
     bad = (~finite).astype(jnp.int32)
     return self.replace(
         step=self.step + 1,
-        params=pick(params, self.params),
+        params=params,
         opt_state=pick(opt_state, self.opt_state),
         batch_stats=pick(new_batch_stats, self.batch_stats) if self.batch_stats else self.batch_stats,
         rng=new_rng,
