@@ -252,10 +252,14 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.max_nonfinite_in_row = 5
   t.mesh_axes = ("data",)
   if scale in ("demo", "tiny"):
+    # Demo: sized so that the whole default `run` (teacher, student, student + KD, evaluation) fits in
+    # roughly 15 minutes on 2 CPU cores, most of it XLA compilation; raise --config.train.steps /
+    # --config.train.epochs for meaningful accuracy (steps=-1 trains `epochs` full epochs).
     t.batch_size = 2
     t.epochs = 6
+    t.steps = 30
     t.lr = 0.003
-    t.ckpt_every_steps = 25
+    t.ckpt_every_steps = 10
     t.log_every_steps = 5
     t.eval_every_epochs = 2
   if scale == "tiny":

@@ -342,10 +342,11 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   _log("stage: batch-1 latency and parameters")
   lat_batch = next(iter(val_ds.eval_iterator(1)))[0]
   runs, warm = int(config.eval.latency_runs), int(config.eval.latency_warmup)
-  for key, cfg, v in (("teacher", t_cfg, t_vars), ("student", config, s_vars or k_vars),
-                      ("student_kd", config, k_vars)):
+  t_lat = measure_latency(t_cfg, t_vars, lat_batch, runs, warm)
+  s_lat = measure_latency(config, k_vars, lat_batch, runs, warm)   # same architecture with or without KD
+  for key, v, lat in (("teacher", t_vars, t_lat), ("student", s_vars or k_vars, s_lat), ("student_kd", k_vars, s_lat)):
     if key in rows:
-      rows[key].update(params=count_params(v), latency_ms=measure_latency(cfg, v, lat_batch, runs, warm))
+      rows[key].update(params=count_params(v), latency_ms=lat)
   for key in ("student", "student_kd"):
     if key in rows:
       try:

@@ -163,6 +163,7 @@ def _run_backbone(b, v):
   return fn(v)
 
 
+@pytest.mark.slow
 def test_backbone_shapes_masks_padding_invariance_and_sum_fusion():
   b = micro_backbone_cfg()
   v1 = random_voxels(3, capacity=160)

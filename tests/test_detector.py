@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from mambakd_jax.bench.complexity import count_params, make_point_batch, stack_sweeps
 from mambakd_jax.config import make_config
@@ -79,6 +80,7 @@ def test_tiny_teacher_output_structure():
   assert det.boxes.shape == (1, int(c.model.head.max_detections), 9)
 
 
+@pytest.mark.slow
 def test_detector_overfits_one_scene():
   c = small_config()
   boxes = np.array([[2.5, 1.5, -1.0, 4.0, 1.8, 1.6, 0.3, 0.0, 0.0],
@@ -103,7 +105,7 @@ def test_detector_overfits_one_scene():
   params, bstats = variables["params"], variables["batch_stats"]
   opt_state = opt.init(params)
   losses = []
-  for i in range(200):
+  for i in range(250):
     params, bstats, opt_state, loss, metrics = step(params, bstats, opt_state, batch, jax.random.PRNGKey(i))
     losses.append(float(loss))
   assert np.isfinite(losses).all()

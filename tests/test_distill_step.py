@@ -219,3 +219,30 @@ def test_bad_feature_source(setup_conv):
     select_level(o, "block7")
   with pytest.raises(ValueError, match="feature_source"):
     select_level(o, "middle")
+
+
+@pytest.mark.parametrize("kind", ["conv1x1", "mlp", "transformer", "mamba"])
+def test_projectors_shape_and_inert_padding(kind):
+  from mambakd_jax.distill import projectors
+  batch = make_batch(7)
+  out, _ = standin_fns(8).apply(jax.jit(standin_fns(8).init)(jax.random.PRNGKey(0), batch), batch, False, None)
+  vox = out.voxels
+  proj = projectors.make_projector(kind, 12)
+  if kind in ("mamba", "transformer"):
+    proj = proj.clone(window_shape=(8, 8, 2), group_size=16)
+  params = jax.jit(lambda v: proj.init(jax.random.PRNGKey(1), v, False))(vox)
+  fwd = jax.jit(lambda p, v: proj.apply(p, v, False))
+  y = fwd(params, vox)
+  assert y.features.shape == (vox.capacity, 12)
+  mask = np.asarray(vox.mask)
+  assert np.all(np.asarray(y.features)[~mask] == 0)
+  # Garbage in padded rows does not change any valid output.
+  noisy = vox.replace(features=jnp.where(vox.mask[:, None], vox.features, 123.0))
+  np.testing.assert_allclose(np.asarray(fwd(params, noisy).features)[mask], np.asarray(y.features)[mask],
+                             rtol=1e-5, atol=1e-5)
+
+
+def test_unknown_projector():
+  from mambakd_jax.distill import projectors
+  with pytest.raises(ValueError, match="unknown projector"):
+    projectors.make_projector("rnn", 8)

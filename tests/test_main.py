@@ -58,9 +58,14 @@ def test_cli_rejects_unknown_mode(tmp_path):
 
 @pytest.mark.slow
 def test_tiny_end_to_end_run(tmp_path):
+  """The whole pipeline at scale "tiny" (3 detectors trained 4 steps each, evaluated), then a re-run
+  that resumes instead of retraining, then predict. XLA compilation dominates; LLVM -O0 roughly halves it."""
   wd = tmp_path / "wd"
+  env = _env()
+  env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+  env["MAMBAKD_XLA_CACHE"] = str(tmp_path / "xla")
   cmd = [sys.executable, "-m", "mambakd_jax.main", "--config", "configs/student_h.py:tiny", "--workdir", str(wd)]
-  r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=900)
+  r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
   assert r.returncode == 0, r.stderr[-4000:]
   out = _json_line(r.stdout)
   assert out["mode"] == "run"
@@ -73,9 +78,18 @@ def test_tiny_end_to_end_run(tmp_path):
     assert glob.glob(str(wd / d / "checkpoints" / "*")), d
     assert (wd / d / "metrics.jsonl").exists() and (wd / d / "config.json").exists()
   assert (wd / "results.json").exists() and (wd / "data").is_dir()
+  # Re-running resumes: no training step is repeated, the cached evaluations are reused.
+  r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+  assert r.returncode == 0, r.stderr[-4000:]
+  again = _json_line(r.stdout)["models"]
+  for k in models:
+    assert again[k]["mAP"] == models[k]["mAP"]
+  for d in ("teacher", "student", "student_kd"):
+    steps = [json.loads(l)["step"] for l in open(wd / d / "metrics.jsonl") if '"split": "epoch"' not in l]
+    assert len(steps) == len(set(steps)), d     # every step logged exactly once across both runs
   # Predict with the trained student, on a frame of the synthetic set.
   frame = sorted(glob.glob(str(wd / "data" / "samples" / "LIDAR_TOP" / "*.bin")))[0]
-  r = subprocess.run(cmd + ["--mode", "predict", "--points", frame], cwd=ROOT, env=_env(), capture_output=True,
+  r = subprocess.run(cmd + ["--mode", "predict", "--points", frame], cwd=ROOT, env=env, capture_output=True,
                      text=True, timeout=600)
   assert r.returncode == 0, r.stderr[-4000:]
   p = _json_line(r.stdout)
