@@ -9,12 +9,13 @@ nuScenes key frame stacked into a 10-sweep-sized cloud (`stack_sweeps`: sweep k 
 writes it to --out (default /tmp/bench_models.txt); the parameter table alone also goes to
 --params-out (default /tmp/params_table.md).
 
-  python benchmarks/models.py                                   # params of all, timing of the default set
+  python benchmarks/models.py                                   # parameter table of all (seconds)
   python benchmarks/models.py --models teacher,student_d,student_g,student_h --sweeps 10 --runs 5
   python benchmarks/models.py --params-only
 
-CPU note: a full nuScenes-size teacher forward takes a long time on a small CPU; the default
-timed set is teacher + student_h with --sweeps 1. Pass --sweeps 10 on an accelerator.
+CPU note: a nuScenes-size teacher forward takes ~67 s on a loaded 2-core CPU (compile several
+minutes), so nothing is timed by default; `--models teacher,student_h --sweeps 1` took ~24 min
+here. Use --sweeps 10 (the paper's input size) on an accelerator.
 """
 
 from __future__ import annotations
@@ -96,8 +97,9 @@ def params_table(names) -> str:
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  ap.add_argument("--models", default="teacher,student_h",
-                  help="comma list of configs to time (all: teacher,student_a,...,student_h,lion,centerpoint)")
+  ap.add_argument("--models", default="",
+                  help="comma list of configs to time, e.g. teacher,student_d,student_g,student_h (default: none, "
+                       "parameters only; a nuScenes-size teacher forward takes ~1 min on a 2-core CPU)")
   ap.add_argument("--param-models", default=",".join(k for k in PAPER),
                   help="configs whose parameters are counted (cheap)")
   ap.add_argument("--sweeps", type=int, default=1, help="sweeps stacked from the real frame (paper: 10)")

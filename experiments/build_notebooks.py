@@ -78,7 +78,8 @@ print(len(train_ds), "train /", len(val_ds), "val samples;", {k: v.shape for k, 
       code(r'''
 t0 = time.time()
 t_vars, t_res = pipeline.train_detector(teacher_cfg, os.path.join(WORKDIR, "teacher"), train_ds, val_ds, desc="teacher")
-print(f"teacher: {t_res.steps_run} steps in {time.time() - t0:.0f} s; last loss {t_res.last_metrics.get('loss'):.3f}")
+print(f"teacher: {t_res.steps_run} steps run in {time.time() - t0:.0f} s (resumed from step {t_res.resumed_from}); "
+      f"last loss {float(t_res.last_metrics.get('loss', float('nan'))):.3f}")
 '''),
       md("## 4. Distil a pruned student\n\n`student_h` (widths 0.75 / 0.5 / 0.5, depth 0.25) with the box-aware Mamba feature KD + head KD (`config.distill.method = 'ours'`)."),
       code(r'''
@@ -86,8 +87,8 @@ student_cfg = make_config(SCALE, name="student_h", width_3db=0.75, width_bb=0.5,
 t0 = time.time()
 s_vars, s_res = pipeline.distill_student(student_cfg, teacher_cfg, t_vars, os.path.join(WORKDIR, "student_h_kd"),
                                          train_ds, val_ds)
-print(f"student: {s_res.steps_run} steps in {time.time() - t0:.0f} s; last KD feature loss "
-      f"{s_res.last_metrics.get('kd_feat', float('nan')):.4f}")
+print(f"student: {s_res.steps_run} steps run in {time.time() - t0:.0f} s; last KD feature loss "
+      f"{float(s_res.last_metrics.get('kd_feat', float('nan'))):.4f}")
 '''),
       md("## 5. Evaluate\n\nnuScenes detection metrics (mAP, NDS) on the synthetic validation split, computed at the end of each training (`history`)."),
       code(r'''

@@ -252,14 +252,14 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.max_nonfinite_in_row = 5
   t.mesh_axes = ("data",)
   if scale in ("demo", "tiny"):
-    # Demo: sized so that the whole default `run` (teacher, student, student + KD, evaluation) fits in
-    # roughly 15 minutes on 2 CPU cores, most of it XLA compilation; raise --config.train.steps /
-    # --config.train.epochs for meaningful accuracy (steps=-1 trains `epochs` full epochs).
+    # Demo: a short schedule so that the default `run` stays a demonstration on a laptop CPU (measured on
+    # 2 shared cores: ~6 min XLA compile per train step, ~20 s per demo teacher step, ~5 s per val
+    # sample). Raise --config.train.steps, or set it to -1 to train `epochs` full epochs, for accuracy.
     t.batch_size = 2
     t.epochs = 6
-    t.steps = 30
+    t.steps = 12
     t.lr = 0.003
-    t.ckpt_every_steps = 10
+    t.ckpt_every_steps = 6
     t.log_every_steps = 5
     t.eval_every_epochs = 2
   if scale == "tiny":
