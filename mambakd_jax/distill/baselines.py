@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+from mambakd_jax.models.heads.targets import gaussian_radius
 from mambakd_jax.models.outputs import DetectorOutput, HeadOutput
 from mambakd_jax.ops.voxels import SparseVoxels
 
@@ -48,26 +49,6 @@ def bev_cell_size(pc_range: Sequence[float], height: int, width: int) -> Tuple[f
   if len(pc_range) != 6:
     raise ValueError(f"point_cloud_range must have 6 values, got {len(pc_range)}")
   return ((pc_range[3] - pc_range[0]) / width, (pc_range[4] - pc_range[1]) / height)
-
-
-def gaussian_radius(size_x: Array, size_y: Array, min_overlap: float) -> Array:
-  """CenterNet/CenterPoint Gaussian radius (in cells) for a box of (size_x, size_y) cells.
-
-  The smallest of the three radii for which a shifted box still has IoU >= min_overlap with the
-  GT (the CenterPoint variant of the formula, including its /2 denominators).
-  """
-  h, w, o = size_x, size_y, min_overlap
-  b1 = h + w
-  c1 = w * h * (1 - o) / (1 + o)
-  r1 = (b1 + jnp.sqrt(jnp.maximum(b1 ** 2 - 4 * c1, 0.0))) / 2
-  b2 = 2 * (h + w)
-  c2 = (1 - o) * w * h
-  r2 = (b2 + jnp.sqrt(jnp.maximum(b2 ** 2 - 16 * c2, 0.0))) / 2
-  a3 = 4 * o
-  b3 = -2 * o * (h + w)
-  c3 = (o - 1) * w * h
-  r3 = (b3 + jnp.sqrt(jnp.maximum(b3 ** 2 - 4 * a3 * c3, 0.0))) / 2
-  return jnp.minimum(jnp.minimum(r1, r2), r3)
 
 
 def gt_center_cells(gt_boxes: Array, gt_mask: Array, height: int, width: int,
