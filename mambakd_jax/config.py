@@ -336,7 +336,27 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.model.pruning.width_dh = width_dh
   c.model.pruning.depth_3db = depth_3db
   apply_pruning(c.model)
+  # What the concrete widths/depths above were computed from (see `check_pruning`).
+  c.model.pruning_applied = ml_collections.ConfigDict(c.model.pruning.to_dict())
   return c
+
+
+def check_pruning(config: ml_collections.ConfigDict) -> None:
+  """Raises ValueError when `config.model.pruning` was changed after the config was built.
+
+  The multipliers are turned into concrete layer widths/depths by `make_config`, so a command-line
+  override such as `--config.model.pruning.width_3db=0.5` would otherwise be silently ignored.
+  """
+  m = config.model
+  if "pruning_applied" not in m:
+    return
+  for k in ("width_3db", "width_bb", "width_dh", "depth_3db"):
+    if float(m.pruning[k]) != float(m.pruning_applied[k]):
+      raise ValueError(
+          f"config.model.pruning.{k} was overridden to {m.pruning[k]} after the config was built "
+          f"(built with {m.pruning_applied[k]}); pruning multipliers set the layer widths when the "
+          "config is made: pick a configs/student_*.py file, or write a config file that calls "
+          "mambakd_jax.config.make_config(..., width_3db=..., width_bb=..., width_dh=..., depth_3db=...)")
 
 
 def _scale_ch(c: int, w: float, multiple: int = 8) -> int:

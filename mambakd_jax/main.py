@@ -197,6 +197,11 @@ def main(argv) -> None:
   config = _CONFIG.value
   if config is None:
     raise app.UsageError("--config is required, e.g. --config configs/student_h.py")
+  from mambakd_jax.config import check_pruning
+  try:
+    check_pruning(config)
+  except ValueError as e:
+    raise app.UsageError(str(e)) from e
   workdir = os.path.abspath(_WORKDIR.value or os.path.join("workdir", str(config.name)))
   mode = _MODE.value
   _enable_compilation_cache()
