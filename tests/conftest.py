@@ -5,6 +5,10 @@ import os
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 import pytest  # noqa: E402
+
+# The real LiDAR frames of ../shared/data (beside the repository checkout, as in CI).
+SHARED_DATA = os.environ.get("MAMBAKD_SHARED_DATA") or os.path.normpath(
+    os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"))
 from hypothesis import settings  # noqa: E402
 
 settings.register_profile("ci", deadline=None, max_examples=25, derandomize=True)

@@ -1,11 +1,13 @@
 """voxelize vs a naive per-point Python reference (dict in order of first appearance)."""
 
 import glob
+import os
 import math
 import warnings
 
 import numpy as np
 import pytest
+from conftest import SHARED_DATA
 from hypothesis import given, settings, strategies as st
 
 from mambakd_jax.data.voxelize import grid_size, spatial_shape, voxelize, voxelize_jax
@@ -123,7 +125,7 @@ def test_random_matches_naive(seed, num, cap):
 
 
 def test_real_nuscenes_frame():
-  files = glob.glob("/work/shared/data/mmdet3d_demo_nuscenes/*.pcd.bin")
+  files = glob.glob(os.path.join(SHARED_DATA, "mmdet3d_demo_nuscenes", "*.pcd.bin"))
   if not files:
     pytest.skip("nuScenes demo frame not available")
   pts = np.fromfile(files[0], np.float32).reshape(-1, 5)[::4]
