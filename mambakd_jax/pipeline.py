@@ -29,7 +29,7 @@ import ml_collections
 import numpy as np
 
 from mambakd_jax.train import loop, sharding
-from mambakd_jax.train.checkpoint import Checkpointer
+from mambakd_jax.train.checkpoint import restore_variables
 
 REPO_CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 
@@ -153,28 +153,6 @@ def variables_of(state) -> Dict[str, Any]:
   if state.batch_stats:
     v["batch_stats"] = state.batch_stats
   return v
-
-
-def restore_variables(ckpt_dir: str) -> Tuple[int, Dict[str, Any]]:
-  """Detector variables of the newest good checkpoint in `ckpt_dir` (a workdir or its checkpoints/)."""
-  d = ckpt_dir if os.path.basename(os.path.normpath(ckpt_dir)) == "checkpoints" else os.path.join(ckpt_dir, "checkpoints")
-  if not os.path.isdir(d):
-    raise ValueError(f"no checkpoints directory at {d}")
-  ck = Checkpointer(d, async_save=False)
-  try:
-    r = ck.restore(None)
-  finally:
-    ck.close()
-  if r is None:
-    raise ValueError(f"{d} holds no checkpoint")
-  step, st, _ = r
-  params = st["params"]
-  if isinstance(params, Mapping) and "detector" in params:
-    params = params["detector"]
-  v = {"params": params}
-  if st.get("batch_stats"):
-    v["batch_stats"] = st["batch_stats"]
-  return step, v
 
 
 # ------------------------------------------------------------------------------------------ stages

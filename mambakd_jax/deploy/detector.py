@@ -183,21 +183,8 @@ def export_workdir(workdir: str, *, config: Any = None, out_dir: Optional[str] =
                    platforms: Optional[Sequence[str]] = None) -> str:
   """Exports the latest checkpoint of `<workdir>/checkpoints` (a detector or a distilled student:
   then `params["detector"]` is taken) to `out_dir` (default `<workdir>/export`)."""
-  from mambakd_jax.train.checkpoint import Checkpointer   # training code: only on this path
+  from mambakd_jax.train.checkpoint import restore_variables   # training code: only on this path
   cfg = _load_config(workdir, config)
-  ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), async_save=False)
-  try:
-    restored = ckpt.restore(None)
-  finally:
-    ckpt.close()
-  if restored is None:
-    raise ValueError(f"{workdir}/checkpoints holds no checkpoint to export")
-  step, state, _ = restored
-  params = state["params"]
-  if isinstance(params, dict) and "detector" in params:
-    params = params["detector"]
-  variables = {"params": params}
-  if state.get("batch_stats"):
-    variables["batch_stats"] = state["batch_stats"]
+  step, variables = restore_variables(workdir)
   return dexport.export_detector(cfg, variables, out_dir or os.path.join(workdir, "export"), platforms,
                                  checkpoint_step=int(step), source=os.path.abspath(workdir))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import warnings
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 import jax
 import orbax.checkpoint as ocp
@@ -102,3 +102,25 @@ class Checkpointer:
 
   def __exit__(self, *exc) -> None:
     self.close()
+
+
+def restore_variables(ckpt_dir: str) -> Tuple[int, Dict[str, Any]]:
+  """Detector variables of the newest good checkpoint in `ckpt_dir` (a workdir or its checkpoints/)."""
+  d = ckpt_dir if os.path.basename(os.path.normpath(ckpt_dir)) == "checkpoints" else os.path.join(ckpt_dir, "checkpoints")
+  if not os.path.isdir(d):
+    raise ValueError(f"no checkpoints directory at {d}")
+  ck = Checkpointer(d, async_save=False)
+  try:
+    r = ck.restore(None)
+  finally:
+    ck.close()
+  if r is None:
+    raise ValueError(f"{d} holds no checkpoint")
+  step, st, _ = r
+  params = st["params"]
+  if isinstance(params, Mapping) and "detector" in params:
+    params = params["detector"]
+  v = {"params": params}
+  if st.get("batch_stats"):
+    v["batch_stats"] = st["batch_stats"]
+  return step, v
