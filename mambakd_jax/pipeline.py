@@ -114,6 +114,21 @@ def count_params(variables) -> int:
   return int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"])))
 
 
+def eval_config(config):
+  """detection_cvpr_2019 with each class range capped at the grid's half extent.
+
+  A detector cannot see past its point-cloud range, so GT beyond it would only count as misses. At
+  nuScenes geometry (54 m half extent, class ranges <= 50 m) this changes nothing; on the demo grid
+  (25.6 m) it caps every class at 25.6 m.
+  """
+  import dataclasses
+  from mambakd_jax.eval import nuscenes_metrics as nm
+  base = nm.DetectionConfig()
+  r = config.data.point_cloud_range
+  half = min(abs(r[0]), abs(r[1]), abs(r[3]), abs(r[4]))
+  return dataclasses.replace(base, class_range=tuple(min(float(c), half) for c in base.class_range))
+
+
 def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optional[int] = None
              ) -> Dict[str, Any]:
   """nuScenes metrics (mAP, NDS, per-class AP) of `variables` on `val_ds` (eval mode, batch 1)."""
@@ -137,7 +152,7 @@ def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optiona
     raise ValueError("the run pipeline evaluates nuScenes-format data; use --mode eval for custom data")
   transforms = ev_export.transforms_from_dataroot(root, version)
   sub = ev_export.detections_to_submission(dets, names, transforms, sample_tokens=list(dets))
-  summary = nm.evaluate_nuscenes(root, version, str(config.data.val_split), sub)
+  summary = nm.evaluate_nuscenes(root, version, str(config.data.val_split), sub, cfg=eval_config(config))
   return {"mAP": float(summary["mean_ap"]), "NDS": float(summary["nd_score"]),
           "per_class_ap": {k: float(v) for k, v in summary["mean_dist_aps"].items()},
           "tp_errors": {k: float(v) for k, v in summary["tp_errors"].items()},
