@@ -21,7 +21,6 @@ here. Use --sweeps 10 (the paper's input size) on an accelerator.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import platform
@@ -70,13 +69,9 @@ is 18.97 M (0.81) and a / b / c are 1.22-1.25 x the paper's.
 
 
 def load_config(name: str, scale: str = "nuscenes"):
-  path = os.path.join(ROOT, "configs", f"{name}.py")
-  if not os.path.isfile(path):
-    raise ValueError(f"no config file {path}")
-  spec = importlib.util.spec_from_file_location(f"cfg_{name}", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config(scale)
+  """`configs/<name>.py:get_config(scale)` (name may also be a path); see pipeline.load_config_file."""
+  from mambakd_jax.pipeline import load_config_file
+  return load_config_file(name, scale)
 
 
 def params_table(names) -> str:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime
 import math
-import importlib.util
 import json
 import os
 import platform
@@ -19,14 +18,9 @@ SHARED_DATA = os.path.normpath(os.path.join(REPO, "..", "shared", "data"))
 
 
 def load_config(name: str, scale: str = "demo"):
-  """`configs/<name>.py:get_config(scale)` (name may also be a path to a config file)."""
-  path = name if name.endswith(".py") else os.path.join(REPO, "configs", f"{name}.py")
-  if not os.path.isfile(path):
-    raise ValueError(f"config {name!r} not found at {path}")
-  spec = importlib.util.spec_from_file_location(f"_cfg_{os.path.basename(path)[:-3]}", path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config(scale)
+  """`configs/<name>.py:get_config(scale)` (name may also be a path); see pipeline.load_config_file."""
+  from mambakd_jax.pipeline import load_config_file
+  return load_config_file(name, scale)
 
 
 def parse_seeds(s: str) -> List[int]:
