@@ -300,3 +300,37 @@ def test_fused_custom_vjp_matches_finite_differences_of_naive_loop(reverse):
         vals.append(np.sum(naive_scan(**xx, delta_softplus=True, mask=mask, reverse=reverse) * w))
       fd = (vals[0] - vals[1]) / 2e-6
       np.testing.assert_allclose(float(grads[i][idx]), fd, rtol=1e-5, atol=1e-7, err_msg=k)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_per_row_A_matches_naive_and_per_row_gradients(reverse):
+  """A of shape (batch, d_inner, d_state): row b scans with A[b] (values vs the naive loop run row by
+  row); dA[b] equals the gradient of row b alone with a shared A."""
+  rng = np.random.default_rng(11)
+  x, mask = make_inputs(rng, 3, 11, 3, 4, with_mask=True)
+  a_rows = -rng.uniform(0.2, 2.0, (3, 3, 4)).astype(np.float32)
+  kw = dict(D=x["D"], z=x["z"], delta_bias=x["delta_bias"], delta_softplus=True, reverse=reverse)
+  ref = np.concatenate([naive_scan(x["u"][b:b + 1], x["delta"][b:b + 1], a_rows[b], x["B"][b:b + 1],
+                                   x["C"][b:b + 1], mask=mask[b:b + 1], **dict(kw, z=x["z"][b:b + 1]))
+                        for b in range(3)])
+  for method in ("sequential", "associative", "fused"):
+    y = selective_scan(x["u"], x["delta"], a_rows, x["B"], x["C"], mask=mask, method=method, **kw)
+    np.testing.assert_allclose(np.asarray(y), ref, rtol=1e-4, atol=1e-5, err_msg=method)
+
+    def loss_rows(a):
+      return jnp.sum(jnp.sin(selective_scan(x["u"], x["delta"], a, x["B"], x["C"], mask=mask,
+                                            method=method, **kw)))
+
+    def loss_one(a, b):
+      sl = lambda t: t[b:b + 1]
+      return jnp.sum(jnp.sin(selective_scan(sl(x["u"]), sl(x["delta"]), a, sl(x["B"]), sl(x["C"]),
+                                            mask=mask[b:b + 1], method=method, D=x["D"],
+                                            z=sl(x["z"]), delta_bias=x["delta_bias"],
+                                            delta_softplus=True, reverse=reverse)))
+
+    g = np.asarray(jax.grad(loss_rows)(jnp.asarray(a_rows)))
+    for b in range(3):
+      np.testing.assert_allclose(g[b], np.asarray(jax.grad(loss_one)(jnp.asarray(a_rows[b]), b)),
+                                 rtol=1e-4, atol=1e-5, err_msg=f"{method} dA row {b}")
+  with pytest.raises(ValueError, match="A must be"):
+    selective_scan(x["u"], x["delta"], a_rows[:2], x["B"], x["C"])

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 from mambakd_jax.models.mamba import MambaBlock
 from mambakd_jax.ops import window as win_ops
 from mambakd_jax.ops.merge import PatchExpanding3D, PatchMerging3D
-from mambakd_jax.ops.sparse import subm_conv3d
+from mambakd_jax.ops.sparse import neighbor_table, subm_conv3d
 from mambakd_jax.ops.voxels import SparseVoxels
 
 __all__ = [
@@ -53,11 +53,29 @@ def count_dropped(mask: jax.Array, child_to_parent: jax.Array) -> jax.Array:
   return jnp.sum((mask & (c2p < 0)).astype(jnp.int32))
 
 
+def voxel_neighbors(voxels: SparseVoxels) -> jax.Array:
+  """(N, 27) 3x3x3 submanifold neighbour table of `voxels` (see ops.sparse.neighbor_table)."""
+  return neighbor_table(voxels.coords, voxels.mask, voxels.spatial_shape, voxels.batch_size, 3)
+
+
 def level_capacities(n: int, depth: int, ratio: float) -> Tuple[int, ...]:
   """Capacities of the depth+1 levels of a LIONBlock: ceil(n * ratio**l), l = 0..depth."""
   if not 0.0 < ratio <= 1.0:
     raise ValueError(f"coarse_capacity ratio must be in (0, 1], got {ratio}")
   return tuple(max(1, math.ceil(n * ratio ** l)) for l in range(depth + 1))
+
+
+def lion_layouts(voxels: SparseVoxels, window_shape: Sequence[int], group_size: int,
+                 directions: Sequence[str] = ("x", "y"), shift: bool = False) -> Tuple:
+  """One `window.GroupLayout` per direction: LION's window order of `voxels` cut into groups."""
+  num_groups = win_ops.default_num_groups(voxels.capacity, int(group_size), voxels.batch_size)
+  out = []
+  for d in directions:
+    perm = win_ops.window_sort_order(voxels.coords, voxels.mask, voxels.spatial_shape,
+                                     tuple(window_shape), d, bool(shift))
+    out.append(win_ops.make_groups(voxels.coords, voxels.mask, perm, voxels.batch_size,
+                                   int(group_size), num_groups))
+  return tuple(out)
 
 
 class LIONLayer(nn.Module):
@@ -85,17 +103,17 @@ class LIONLayer(nn.Module):
   scan_method: str = "auto"
 
   @nn.compact
-  def __call__(self, voxels: SparseVoxels, train: bool) -> SparseVoxels:
+  def __call__(self, voxels: SparseVoxels, train: bool, layouts: Optional[Tuple] = None) -> SparseVoxels:
+    """`layouts`: optional `lion_layouts(voxels, window_shape, group_size, directions, shift)` of
+    these coordinates, shared by layers that see the same voxel set (the sort is computed once)."""
     if voxels.num_channels != self.dim:
       raise ValueError(f"LIONLayer(dim={self.dim}) got {voxels.num_channels} channels")
     feats = voxels.features
-    n = voxels.capacity
-    num_groups = win_ops.default_num_groups(n, int(self.group_size), voxels.batch_size)
-    for i, d in enumerate(self.directions):
-      perm = win_ops.window_sort_order(voxels.coords, voxels.mask, voxels.spatial_shape,
-                                       tuple(self.window_shape), d, self.shift)
-      layout = win_ops.make_groups(voxels.coords, voxels.mask, perm, voxels.batch_size,
-                                   int(self.group_size), num_groups)
+    if layouts is None:
+      layouts = lion_layouts(voxels, self.window_shape, self.group_size, self.directions, self.shift)
+    if len(layouts) != len(self.directions):
+      raise ValueError(f"LIONLayer got {len(layouts)} layouts for directions {tuple(self.directions)}")
+    for i, (d, layout) in enumerate(zip(self.directions, layouts)):
       grouped = win_ops.gather_groups(feats, layout)
       out = MambaBlock(d_model=self.dim, d_state=self.d_state, d_conv=self.d_conv, expand=self.expand,
                        drop_path=self.drop_path, scan_method=self.scan_method,
@@ -154,29 +172,41 @@ class LIONBlock(nn.Module):
   mamba: Optional[Dict] = None
 
   @nn.compact
-  def __call__(self, voxels: SparseVoxels, train: bool) -> Tuple[SparseVoxels, jax.Array]:
+  def __call__(self, voxels: SparseVoxels, train: bool, neighbors: Optional[jax.Array] = None,
+               layouts0: Optional[Tuple] = None) -> Tuple[SparseVoxels, jax.Array]:
+    """`neighbors` / `layouts0`: optional precomputed neighbour table and unshifted window layouts of
+    the input voxels. Encoder layer i and decoder layer depth-i run on the same voxel set (level i),
+    so their window layouts are computed once when their shift flags agree."""
     if self.depth < 1:
       raise ValueError(f"LIONBlock depth must be >= 1, got {self.depth}")
     mk = dict(self.mamba or {})
     caps = level_capacities(voxels.capacity, self.depth, self.coarse_capacity)
     x = voxels
     skips, maps = [], []
+    layout_cache = {} if layouts0 is None else {(0, False): layouts0}
+
+    def layouts(level: int, vox: SparseVoxels, sh: bool):
+      if (level, sh) not in layout_cache:
+        layout_cache[(level, sh)] = lion_layouts(vox, self.window_shape, self.group_size, shift=sh)
+      return layout_cache[(level, sh)]
+
     dropped = jnp.zeros((), jnp.int32)
     for i in range(self.depth):
       sh = bool(self.shift) and i % 2 == 1
       x = x.with_features(x.features + PositionEmbeddingLearned(self.dim, name=f"pos_embed{i}")(x, train))
       x = LIONLayer(self.dim, tuple(self.window_shape), int(self.group_size), shift=sh,
-                    name=f"enc{i}", **mk)(x, train)
+                    name=f"enc{i}", **mk)(x, train, layouts(i, x, sh))
       skips.append(x)
       parent, c2p = PatchMerging3D(self.dim, tuple(self.down_scale_xyz), diffusion=False,
-                                   out_capacity=caps[i + 1], name=f"merge{i}")(x)
+                                   out_capacity=caps[i + 1], name=f"merge{i}")(
+                                       x, neighbors=neighbors if i == 0 else None)
       dropped = dropped + count_dropped(x.mask, c2p)
       maps.append(c2p)
       x = parent
     for i in range(self.depth):
       sh = bool(self.shift) and i % 2 == 1
       x = LIONLayer(self.dim, tuple(self.window_shape), int(self.group_size), shift=sh,
-                    name=f"dec{i}", **mk)(x, train)
+                    name=f"dec{i}", **mk)(x, train, layouts(self.depth - i, x, sh))
       skip, c2p = skips[-1 - i], maps[-1 - i]
       x = PatchExpanding3D(name=f"expand{i}")(x, skip, c2p)
       x = x.with_features(nn.LayerNorm(epsilon=1e-5, name=f"dec_norm{i}")(x.features))
@@ -195,7 +225,9 @@ class ShallowBranch(nn.Module):
   mamba: Optional[Dict] = None
 
   @nn.compact
-  def __call__(self, voxels: SparseVoxels, train: bool) -> SparseVoxels:
+  def __call__(self, voxels: SparseVoxels, train: bool, neighbors: Optional[jax.Array] = None,
+               layouts0: Optional[Tuple] = None) -> SparseVoxels:
+    """`neighbors` / `layouts0`: optional precomputed neighbour table / unshifted window layouts."""
     if self.layers < 0:
       raise ValueError(f"ShallowBranch layers must be >= 0, got {self.layers}")
     c = voxels.num_channels
@@ -203,12 +235,12 @@ class ShallowBranch(nn.Module):
         1.0, "fan_in", "truncated_normal", in_axis=(0, 1, 2, 3), out_axis=4), (3, 3, 3, c, self.dim))
     bias = self.param("conv_bias", nn.initializers.zeros, (self.dim,))
     f = subm_conv3d(voxels.features, voxels.coords, voxels.mask, kernel, voxels.spatial_shape,
-                    voxels.batch_size, bias=bias)
+                    voxels.batch_size, neighbors=neighbors, bias=bias)
     x = voxels.with_features(f)
     for i in range(self.layers):
       sh = bool(self.shift) and i % 2 == 1
       x = LIONLayer(self.dim, tuple(self.window_shape), int(self.group_size), shift=sh,
-                    name=f"layer{i}", **dict(self.mamba or {}))(x, train)
+                    name=f"layer{i}", **dict(self.mamba or {}))(x, train, layouts0 if not sh else None)
     return x.with_features(nn.LayerNorm(epsilon=1e-5, name="norm")(x.features))
 
 
@@ -236,7 +268,10 @@ class MultiBranchBlock(nn.Module):
   mamba: Optional[Dict] = None
 
   @nn.compact
-  def __call__(self, voxels: SparseVoxels, train: bool) -> Tuple[SparseVoxels, jax.Array]:
+  def __call__(self, voxels: SparseVoxels, train: bool,
+               neighbors: Optional[jax.Array] = None) -> Tuple[SparseVoxels, jax.Array]:
+    """`neighbors`: optional `neighbor_table` of the input voxels (else computed here, once, for
+    the shallow branch's Conv3D and the deep branch's first merging)."""
     br = tuple(self.branches)
     if not br or any(b not in ("shallow", "deep") for b in br) or len(set(br)) != len(br):
       raise ValueError(f"branches must be a non-empty subset of ('shallow', 'deep'), got {br}")
@@ -244,13 +279,18 @@ class MultiBranchBlock(nn.Module):
       raise ValueError(f"fusion must be 'sum' or 'concat', got {self.fusion!r}")
     outs = []
     dropped = jnp.zeros((), jnp.int32)
+    if neighbors is None:
+      neighbors = voxel_neighbors(voxels)
+    # Both branches start with an unshifted LION layer on the same voxels: one window sort.
+    layouts0 = lion_layouts(voxels, self.window_shape, self.group_size, shift=False)
     if "shallow" in br:
       outs.append(ShallowBranch(self.dim, int(self.shallow_layers), tuple(self.window_shape),
-                                int(self.group_size), self.shift, self.mamba, name="shallow")(voxels, train).features)
+                                int(self.group_size), self.shift, self.mamba, name="shallow")(
+                                    voxels, train, neighbors, layouts0).features)
     if "deep" in br:
       deep, d = LIONBlock(self.dim, int(self.depth), tuple(self.window_shape), int(self.group_size),
                           tuple(self.down_scale_xyz), self.shift, self.coarse_capacity, self.mamba,
-                          name="deep")(voxels, train)
+                          name="deep")(voxels, train, neighbors, layouts0)
       outs.append(deep.features)
       dropped = dropped + d
     if self.fusion == "sum":
@@ -300,18 +340,20 @@ class MambaBackbone3D(nn.Module):
     dropped = jnp.zeros((), jnp.int32)
     outs = []
     for i in range(n_blocks):
+      # A block keeps its voxel set: its convolutions and the dow's descriptor share one table.
+      nbr = voxel_neighbors(x)
       if kind == "lion":
         x, d = LIONBlock(dim, int(depths[i]), tuple(windows[i]), int(groups[i]), tuple(b.block_down_scales),
-                         bool(b.shift), ratio, mk, name=f"block{i}")(x, train)
+                         bool(b.shift), ratio, mk, name=f"block{i}")(x, train, nbr)
       else:
         x, d = MultiBranchBlock(dim, int(depths[i]), int(shallow[i]), tuple(windows[i]), int(groups[i]),
                                 tuple(b.branches), str(b.fusion), tuple(b.block_down_scales), bool(b.shift),
-                                ratio, mk, name=f"block{i}")(x, train)
+                                ratio, mk, name=f"block{i}")(x, train, nbr)
       dropped = dropped + d
       outs.append(x)
       parent, c2p = PatchMerging3D(dim, (1, 1, int(dow_z[i])), diffusion=bool(b.diffusion),
                                    diff_scale=float(b.diff_scale), out_capacity=x.capacity,
-                                   name=f"dow{i}")(x)
+                                   name=f"dow{i}")(x, neighbors=nbr)
       dropped = dropped + count_dropped(x.mask, c2p)
       x = parent
     x = LIONLayer(dim, tuple(b.out_window), int(b.out_group_size), shift=bool(b.shift), name="linear_out",

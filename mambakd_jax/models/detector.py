@@ -25,6 +25,7 @@ from mambakd_jax.models.backbone2d import BaseBEVResBackbone
 from mambakd_jax.models.backbone3d import MambaBackbone3D
 from mambakd_jax.models.heads import build_head
 from mambakd_jax.models.heads.common import Detections
+from mambakd_jax.models.initialize import fast_init
 from mambakd_jax.models.outputs import DetectorOutput
 from mambakd_jax.models.sparse_conv_encoder import SparseConvEncoder
 from mambakd_jax.models.vfe import DynamicVoxelVFE
@@ -102,11 +103,12 @@ def build_detector(config: Any) -> Detector:
 
 
 def init_detector(config: Any, rng: jax.Array, batch: Mapping[str, Any]) -> Dict[str, Any]:
-  """Variables {'params', 'batch_stats'} from one (example) batch; jitted init."""
+  """Variables {'params', 'batch_stats'} from one (example) batch; jitted init of only what the
+  variables depend on (`models.initialize.fast_init`: the forward pass is not compiled)."""
   model = build_detector(config)
   keys = {k: jnp.asarray(batch[k]) for k in BATCH_KEYS if k in batch}
   p_rng, d_rng = jax.random.split(rng)
-  variables = jax.jit(lambda r1, r2, b: model.init({"params": r1, "dropout": r2}, b, train=False))(
+  variables = fast_init(lambda r1, r2, b: model.init({"params": r1, "dropout": r2}, b, train=False))(
       p_rng, d_rng, keys)
   return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
 

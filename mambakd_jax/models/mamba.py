@@ -8,8 +8,9 @@ Mamba (d_inner = expand * d_model, dt_rank = ceil(d_model / 16)):
     u  = silu(depthwise conv over L (k = d_conv, with bias))   causal forward, anti-causal backward
     x_proj (no bias) u -> (dt_low, B, C);  delta = softplus(dt_proj(dt_low)) (kernel + bias),
     y = selective_scan(u, delta, -exp(A_log), B, C, D, z)
-    the backward direction scans from the end (reverse=True) over the same tokens, i.e. exactly
-    the forward computation on the sequence flipped along L (x and z), flipped back.
+    the backward direction scans from the end over the same tokens, i.e. exactly the forward
+    computation on the sequence flipped along L (x and z), flipped back; both directions run as
+    one scan (the flipped backward rows stacked under the forward rows, A per row).
   out_proj (shared, no bias)  d_inner -> d_model applied to y_fwd + y_bwd.
 
 Padding. Tokens with mask False are inert: they never influence a valid token (not through the
@@ -184,8 +185,8 @@ class MambaBlock(nn.Module):
   lion_dt_proj_b_init: bool = False
   norm_epsilon: float = 1e-5
 
-  def _direction(self, x_in: Array, z: Array, mask: Optional[Array], suffix: str,
-                 backward: bool) -> Array:
+  def _direction(self, x_in: Array, suffix: str, backward: bool):
+    """One direction's scan inputs: u, delta (before softplus, bias included), B, C, A, D."""
     d_inner = self.expand * self.d_model
     dt_rank = dt_rank_of(self.d_model)
     u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, name=f"conv1d{suffix}")(x_in)
@@ -206,9 +207,29 @@ class MambaBlock(nn.Module):
     d_name = "D_b" if backward else "D"
     a_log = self.param(a_name, a_log_init(d_inner, self.d_state), (d_inner, self.d_state))
     d_skip = self.param(d_name, nn.initializers.ones, (d_inner,))
-    a = -jnp.exp(a_log.astype(jnp.float32))
-    return selective_scan(u, delta, a, b_mat, c_mat, d_skip, z, None, True, mask=mask,
-                          reverse=backward, method=self.scan_method)
+    return u, delta, b_mat, c_mat, -jnp.exp(a_log.astype(jnp.float32)), d_skip
+
+  def _bidirectional_scan(self, x_in: Array, z: Array, mask: Optional[Array]) -> Array:
+    """y_fwd + y_bwd (G, L, d_inner) with ONE selective scan: the backward direction's inputs are
+    flipped along L and stacked under the forward's along the batch axis, with a per-row A.
+    (Same math as a forward scan plus a reverse scan; half the scan loops to compile and run.)"""
+    g = x_in.shape[0]
+    fwd = self._direction(x_in, "", backward=False)
+    bwd = self._direction(x_in, "_b", backward=True)
+    flip = lambda t: jnp.flip(t, axis=1)
+    u, delta, b_mat, c_mat = (jnp.concatenate([f, flip(b)], 0) for f, b in zip(fwd[:4], bwd[:4]))
+    a = jnp.concatenate([jnp.broadcast_to(fwd[4], (g,) + fwd[4].shape),
+                         jnp.broadcast_to(bwd[4], (g,) + bwd[4].shape)], 0)
+    m = None if mask is None else jnp.concatenate([mask, flip(mask)], 0)
+    y = selective_scan(u, delta, a, b_mat, c_mat, None, None, None, True, mask=m,
+                       method=self.scan_method)
+    gate = jax.nn.silu(z)
+    y_f = (y[:g] + u[:g] * fwd[5].astype(u.dtype)) * gate
+    y_b = flip(y[g:] + u[g:] * bwd[5].astype(u.dtype)) * gate
+    out = y_f + y_b
+    if mask is not None:
+      out = jnp.where(mask[..., None], out, jnp.zeros((), out.dtype))
+    return out
 
   @nn.compact
   def __call__(self, x: Array, mask: Optional[Array] = None, deterministic: bool = True) -> Array:
@@ -230,10 +251,9 @@ class MambaBlock(nn.Module):
     x_in, z = xz[..., :d_inner], xz[..., d_inner:]
     if pmask is not None:
       x_in = jnp.where(pmask[..., None], x_in, jnp.zeros((), x_in.dtype))
-    y_f = self._direction(x_in, z, pmask, "", backward=False)
-    y_b = self._direction(x_in, z, pmask, "_b", backward=True)
+    y = self._bidirectional_scan(x_in, z, pmask)
     out = nn.Dense(self.d_model, use_bias=False, kernel_init=torch_linear_init(),
-                   name="out_proj")(y_f + y_b)
+                   name="out_proj")(y)
     out = nn.LayerNorm(epsilon=self.norm_epsilon, name="norm")(out)
     out = DropPath(self.drop_path, name="drop_path")(out, deterministic)
     out = xp + out

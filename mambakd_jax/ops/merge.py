@@ -170,7 +170,9 @@ class PatchMerging3D(nn.Module):
   eps: float = 1e-5
 
   @nn.compact
-  def __call__(self, voxels: SparseVoxels) -> Tuple[SparseVoxels, jax.Array]:
+  def __call__(self, voxels: SparseVoxels,
+               neighbors: Optional[jax.Array] = None) -> Tuple[SparseVoxels, jax.Array]:
+    """`neighbors`: optional (N, 27) `neighbor_table` of `voxels` for the descriptor conv."""
     c = voxels.num_channels
     if c != self.dim:
       raise ValueError(f"PatchMerging3D(dim={self.dim}) got features with {c} channels")
@@ -179,7 +181,7 @@ class PatchMerging3D(nn.Module):
                                                                         in_axis=(0, 1, 2, 3), out_axis=4),
                         (3, 3, 3, c, c))
     x = subm_conv3d(voxels.features, voxels.coords, voxels.mask, kernel, voxels.spatial_shape,
-                    voxels.batch_size)
+                    voxels.batch_size, neighbors=neighbors)
     x = nn.LayerNorm(epsilon=self.eps, name="descriptor_norm")(x)
     x = nn.gelu(x, approximate=False)
     coords, mask = voxels.coords, voxels.mask

@@ -7,8 +7,9 @@ The math is mamba-ssm's `selective_scan_ref`:
   y_t  = C_t . h_t + D * u_t
   y    = y * silu(z)
 
-Shapes: u, delta, z (batch, L, d_inner); B, C (batch, L, d_state); A (d_inner, d_state);
-D, delta_bias (d_inner,); mask (batch, L) bool. Returns y (batch, L, d_inner) in u's dtype.
+Shapes: u, delta, z (batch, L, d_inner); B, C (batch, L, d_state); A (d_inner, d_state), or
+(batch, d_inner, d_state) for a different A per row (e.g. both directions of a bidirectional block
+stacked along batch, so one scan serves both); D, delta_bias (d_inner,); mask (batch, L) bool. Returns y (batch, L, d_inner) in u's dtype.
 The recurrence runs in float32 (float64 when the inputs are float64).
 
 Masked positions (mask False) are inert: their step has decay 1 and input 0, so the state passes
@@ -59,9 +60,10 @@ def _check_inputs(u, delta, A, B, C, D, z, delta_bias, mask, method) -> None:
   if u.ndim != 3:
     raise ValueError(f"selective_scan: u must be (batch, length, d_inner), got shape {u.shape}")
   batch, length, d_inner = u.shape
-  if A.ndim != 2 or A.shape[0] != d_inner:
-    raise ValueError(f"selective_scan: A must be (d_inner={d_inner}, d_state), got {A.shape}")
-  d_state = A.shape[1]
+  if not ((A.ndim == 2 and A.shape[0] == d_inner) or (A.ndim == 3 and A.shape[:2] == (batch, d_inner))):
+    raise ValueError(f"selective_scan: A must be (d_inner={d_inner}, d_state) or (batch={batch}, "
+                     f"d_inner={d_inner}, d_state), got {A.shape}")
+  d_state = A.shape[-1]
   expect = {"delta": (batch, length, d_inner), "z": (batch, length, d_inner),
             "B": (batch, length, d_state), "C": (batch, length, d_state),
             "D": (d_inner,), "delta_bias": (d_inner,), "mask": (batch, length)}
@@ -121,14 +123,20 @@ def _from_chunks(y: Array, length: int) -> Array:
   return y.transpose(2, 0, 1, 3).reshape(b, n * chunk, f)[:, :length]
 
 
+def _a_state_major(A: Array) -> Array:
+  """A (d, n) -> (n, d); per-row A (b, d, n) -> (b, n, d): the layout of the fused/associative state."""
+  return A.T if A.ndim == 2 else jnp.swapaxes(A, 1, 2)
+
+
 def _scan_sequential(u, dt, A, B, C, reverse):
-  """Reference recurrence. u, dt (b, L, d); B, C (b, L, n); A (d, n) -> (b, L, d)."""
+  """Reference recurrence. u, dt (b, L, d); B, C (b, L, n); A (d, n) or (b, d, n) -> (b, L, d)."""
   b, _, d = u.shape
-  n = A.shape[1]
+  n = A.shape[-1]
+  a_rows = A[None] if A.ndim == 2 else A
 
   def step(h, inputs):
     u_t, dt_t, b_t, c_t = inputs
-    decay = jnp.exp(dt_t[:, :, None] * A[None])
+    decay = jnp.exp(dt_t[:, :, None] * a_rows)
     h = decay * h + (dt_t * u_t)[:, :, None] * b_t[:, None, :]
     return h, jnp.sum(h * c_t[:, None, :], axis=-1)
 
@@ -150,14 +158,14 @@ def _fused_step(a_t):
 def _fused_fwd(u, dt, A, B, C, reverse, chunk):
   """Forward under autodiff: same y, plus the state entering each chunk (nc, b, n, d)."""
   b, length, d = u.shape
-  step = _fused_step(A.T)
+  step = _fused_step(_a_state_major(A))
 
   def chunk_fn(h, inputs):
     h_out, ys = jax.lax.scan(step, h, inputs, reverse=reverse)
     return h_out, (ys, h)
 
   xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C))
-  h0 = jnp.zeros((b, A.shape[1], d), u.dtype)
+  h0 = jnp.zeros((b, A.shape[-1], d), u.dtype)
   _, (ys, h_in) = jax.lax.scan(chunk_fn, h0, xs, reverse=reverse)
   return _from_chunks(ys, length), h_in
 
@@ -172,8 +180,8 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
   The states of a chunk are recomputed from the saved state entering it.
   """
   b, length, d = u.shape
-  n = A.shape[1]
-  a_t = A.T
+  n = A.shape[-1]
+  a_t = _a_state_major(A)
   step = _fused_step(a_t)
 
   def prev_states(h, inputs):  # recompute: emit the state *before* each step
@@ -205,7 +213,8 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
   carry0 = (jnp.zeros((b, n, d), u.dtype), jnp.zeros((b, n, d), u.dtype))
   (_, da), grads = jax.lax.scan(chunk_bwd, carry0, xs + (h_in,), reverse=not reverse)
   du, ddt, db, dc = (_from_chunks(g, length) for g in grads)
-  return du, ddt, jnp.sum(da, axis=0).T, db, dc
+  d_a = jnp.sum(da, axis=0).T if A.ndim == 2 else jnp.swapaxes(da, 1, 2)
+  return du, ddt, d_a, db, dc
 
 
 def _prep_dt(delta, delta_bias, keep, softplus):
@@ -229,7 +238,7 @@ def _fused_full_primal(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reve
   """The whole op in one fori_loop over L on the channel-last arrays (no transposes, no
   separate passes): per step the dt preparation, state update, readout and epilogue."""
   b, length, d = u.shape
-  a_t = A.T
+  a_t = _a_state_major(A)
 
   def at(x, t):
     return None if x is None else jax.lax.dynamic_index_in_dim(x, t, 1, keepdims=False)
@@ -249,7 +258,7 @@ def _fused_full_primal(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reve
       y_t = y_t * k_t
     return h, jax.lax.dynamic_update_index_in_dim(y, y_t, t, 1)
 
-  h0 = jnp.zeros((b, A.shape[1], d), u.dtype)
+  h0 = jnp.zeros((b, A.shape[-1], d), u.dtype)
   _, y = jax.lax.fori_loop(0, length, body, (h0, jnp.zeros_like(u)))
   return y
 
@@ -296,9 +305,9 @@ def _combine(left, right):
 def _scan_associative(u, dt, A, B, C, reverse, chunk=_ASSOC_CHUNK):
   """Chunked associative recurrence. Same shapes as `_scan_sequential`."""
   b, length, d = u.shape
-  n = A.shape[1]
+  n = A.shape[-1]
   chunk = min(chunk, length)
-  a_t = A.T  # (n, d)
+  a_t = _a_state_major(A)  # (n, d) or (b, n, d)
 
   @jax.checkpoint
   def chunk_fn(h, inputs):
@@ -332,7 +341,8 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
   Args:
     u: (batch, L, d_inner) input.
     delta: (batch, L, d_inner) step sizes (before bias / softplus).
-    A: (d_inner, d_state) state matrix (negative reals for a stable scan).
+    A: (d_inner, d_state) state matrix (negative reals for a stable scan), or (batch, d_inner,
+      d_state) for one per row.
     B: (batch, L, d_state) input projection.
     C: (batch, L, d_state) readout.
     D: optional (d_inner,) skip weight.
