@@ -190,6 +190,11 @@ def add_common_args(p) -> None:
   p.add_argument("--epochs", type=int, default=None, help="override config.train.epochs")
   p.add_argument("--eval-samples", type=int, default=None, help="evaluate on the first N val samples")
   p.add_argument("--progress", action="store_true", help="show progress bars")
+  p.add_argument("--teacher-steps", type=int, default=None,
+                 help="override config.train.steps of the teacher only (default: --steps)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="config override, repeatable, e.g. --set data.synthetic.scenes=10 "
+                      "(VALUE is a Python literal, else a string)")
 
 
 def configure(name: str, args) -> Any:
@@ -205,7 +210,33 @@ def configure(name: str, args) -> Any:
     cfg.train.steps = int(args.steps)
   if args.epochs is not None:
     cfg.train.epochs = int(args.epochs)
+  if name == "teacher" and getattr(args, "teacher_steps", None) is not None:
+    cfg.train.steps = int(args.teacher_steps)
+  for item in getattr(args, "set", None) or []:
+    apply_override(cfg, item)
   return cfg
+
+
+def apply_override(cfg, item: str) -> None:
+  """Applies one "dotted.key=value" override to a ConfigDict (ValueError on unknown keys)."""
+  import ast
+  if "=" not in item:
+    raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+  key, raw = item.split("=", 1)
+  try:
+    value = ast.literal_eval(raw)
+  except (ValueError, SyntaxError):
+    value = raw
+  node = cfg
+  parts = key.strip().split(".")
+  for k in parts[:-1]:
+    if k not in node:
+      raise ValueError(f"--set {item!r}: unknown config key {key!r}")
+    node = node[k]
+  if parts[-1] not in node:
+    raise ValueError(f"--set {item!r}: unknown config key {key!r}")
+  node[parts[-1]] = type(node[parts[-1]])(value) if isinstance(node[parts[-1]], (int, float)) and \
+      not isinstance(node[parts[-1]], bool) and isinstance(value, (int, float)) else value
 
 
 def cached(run_dir: str, fn) -> Dict[str, Any]:

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from mambakd_jax.models.initialize import fast_init
 from mambakd_jax.train import loop, sharding
 from mambakd_jax.train.checkpoint import restore_variables
 
@@ -249,22 +250,29 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
 
     def make_state():
       s_vars = s_fns.init(p_rng, ex)
-      p_params = jax.jit(lambda v, b, r: kd_step.init_projector(proj, s_fns.apply, v, b, r,
+      p_params = fast_init(lambda v, b, r: kd_step.init_projector(proj, s_fns.apply, v, b, r,
                                                                  spec.feature_source))(s_vars, ex, k_rng)
       return loop.create_state(config.train, s_vars, total, s_rng, {"projector": p_params})
     fn = kd_step.make_distill_step(s_fns, t_fns, proj, spec, lr_fn)
   else:
     from mambakd_jax.distill import baselines
     kd = baselines.make_baseline(config)
+    sk = baselines.sparsekd_options(config) if method == "sparsekd" else None
+    if sk is not None:
+      lkd = "off" if sk.label_kd_thresh is None else (
+          f"score > {sk.label_kd_thresh}, skip same-class GT BEV IoU > {sk.gt_iou_thresh}")
+      _log(f"sparsekd: teacher-guided init {'on' if sk.tgi else 'off'}; label KD {lkd}")
 
     def make_state():
       s_vars = s_fns.init(p_rng, ex)
-      if method == "sparsekd":
+      if sk is not None and sk.tgi:
         s_vars, _ = baselines.sparsekd_init(teacher_variables, s_vars, t_config.model, config.model)
-      adapter = jax.jit(lambda sv, tv, b, r: baselines.init_baseline(kd, s_fns, sv, t_fns, tv, b, r))(
+      adapter = fast_init(lambda sv, tv, b, r: baselines.init_baseline(kd, s_fns, sv, t_fns, tv, b, r))(
           s_vars, teacher_variables, ex, k_rng)
       return loop.create_state(config.train, s_vars, total, s_rng, {"kd": adapter})
-    fn = baselines.make_baseline_distill_step(s_fns, t_fns, kd, lr_fn)
+    fn = baselines.make_baseline_distill_step(
+        s_fns, t_fns, kd, lr_fn, label_kd_thresh=None if sk is None else sk.label_kd_thresh,
+        label_kd_gt_iou=None if sk is None else sk.gt_iou_thresh)
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
   step = sharding.jit_data_parallel(fn, mesh, num_replicated_args=2)

@@ -191,26 +191,111 @@ def test_match_voxels_against_dict():
     bl.match_voxels(t, s.replace(spatial_shape=(2, 4, 8)))
 
 
-def test_merge_teacher_labels_naive():
-  g = _gt()
-  rng = np.random.default_rng(1)
-  tb = rng.normal(size=(B, 5, 9)).astype(np.float32)
-  ts = rng.uniform(size=(B, 5)).astype(np.float32)
-  tl = rng.integers(0, 2, size=(B, 5)).astype(np.int32)
-  tm = np.ones((B, 5), bool)
-  tm[1, 0] = False
-  thr = [0.5, 0.3]
-  boxes, labels, mask = bl.merge_teacher_labels(*(jnp.asarray(v) for v in (
-      g["gt_boxes"], g["gt_labels"], g["gt_mask"], tb, ts, tl, tm)), thr)
-  for b in range(B):
-    cand = sorted([j for j in range(5) if tm[b, j] and ts[b, j] > thr[tl[b, j]]], key=lambda j: -ts[b, j])
-    free = [m for m in range(4) if not g["gt_mask"][b, m]]
-    exp_boxes, exp_labels, exp_mask = g["gt_boxes"][b].copy(), g["gt_labels"][b].copy(), g["gt_mask"][b].copy()
+def _np_bev_iou(a, b):
+  """Rotated BEV IoU of two (>=7,) boxes with shapely (independent of ops/boxes.py)."""
+  from shapely.geometry import Polygon
+
+  def poly(x):
+    c, s = math.cos(x[6]), math.sin(x[6])
+    pts = [(x[0] + c * u - s * v, x[1] + s * u + c * v)
+           for u, v in ((x[3] / 2, x[4] / 2), (-x[3] / 2, x[4] / 2), (-x[3] / 2, -x[4] / 2), (x[3] / 2, -x[4] / 2))]
+    return Polygon(pts)
+
+  pa, pb = poly(a), poly(b)
+  union = pa.area + pb.area - pa.intersection(pb).area
+  return pa.intersection(pb).area / union if union > 0 else 0.0
+
+
+def _np_merge(gb, gl, gm, tb, ts, tl, tm, thr, iou_thr=None):
+  """Naive label-KD merge: per sample, filter, sort by score, fill free slots in order."""
+  thr = np.atleast_1d(np.asarray(thr, np.float64))       # a scalar applies to every class
+  boxes, labels, mask = gb.copy(), gl.copy(), gm.copy()
+  for b in range(gb.shape[0]):
+    cand = []
+    for j in range(tb.shape[1]):
+      if not (tm[b, j] and tl[b, j] >= 0 and ts[b, j] > thr[min(tl[b, j], len(thr) - 1)]):
+        continue
+      if iou_thr is not None and any(gm[b, m] and gl[b, m] == tl[b, j] and _np_bev_iou(tb[b, j], gb[b, m]) > iou_thr
+                                     for m in range(gb.shape[1])):
+        continue
+      cand.append(j)
+    cand = sorted(cand, key=lambda j: -ts[b, j])          # stable: ties keep index order
+    free = [m for m in range(gb.shape[1]) if not gm[b, m]]
     for slot, j in zip(free, cand):
-      exp_boxes[slot], exp_labels[slot], exp_mask[slot] = tb[b, j], tl[b, j], True
-    np.testing.assert_allclose(np.asarray(boxes[b]), exp_boxes, atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(labels[b]), exp_labels)
-    np.testing.assert_array_equal(np.asarray(mask[b]), exp_mask)
+      boxes[b, slot], labels[b, slot], mask[b, slot] = tb[b, j], tl[b, j], True
+    for slot in free[len(cand):]:
+      labels[b, slot] = -1
+  return boxes, labels, mask
+
+
+def _merge_case(seed, k=5):
+  g = _gt()
+  g["gt_labels"] = np.where(g["gt_mask"], np.array([[0, 1, 0, 0], [1, 0, 0, 0]]), -1).astype(np.int32)
+  rng = np.random.default_rng(seed)
+  tb = rng.normal(size=(B, k, 9)).astype(np.float32)
+  tb[..., 3:6] = rng.uniform(0.5, 3.0, size=(B, k, 3))
+  ts = rng.uniform(size=(B, k)).astype(np.float32)
+  tl = rng.integers(0, 2, size=(B, k)).astype(np.int32)
+  tm = np.ones((B, k), bool)
+  tm[1, 0] = False
+  return g, tb, ts, tl, tm
+
+
+def _check_merge(g, tb, ts, tl, tm, thr, iou_thr=None):
+  got = bl.merge_teacher_labels(*(jnp.asarray(v) for v in (
+      g["gt_boxes"], g["gt_labels"], g["gt_mask"], tb, ts, tl, tm)), thr, iou_thr)
+  ref = _np_merge(g["gt_boxes"], g["gt_labels"], g["gt_mask"], tb, ts, tl, tm, thr, iou_thr)
+  np.testing.assert_allclose(np.asarray(got[0]), ref[0], atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(got[1]), ref[1])
+  np.testing.assert_array_equal(np.asarray(got[2]), ref[2])
+  real = g["gt_mask"]                                     # real GT never moves
+  np.testing.assert_array_equal(np.asarray(got[0])[real], g["gt_boxes"][real])
+  np.testing.assert_array_equal(np.asarray(got[1])[real], g["gt_labels"][real])
+  return ref
+
+
+@pytest.mark.parametrize("thr", [[0.5, 0.3], 0.4, 0.0])
+def test_merge_teacher_labels_naive(thr):
+  g, tb, ts, tl, tm = _merge_case(1)
+  _, _, mask = _check_merge(g, tb, ts, tl, tm, thr)
+  if thr == 0.0:                                          # 4 / 5 candidates, 2 free slots each: full
+    assert mask.all()
+
+
+def test_merge_teacher_labels_no_free_slot_and_all_below():
+  g, tb, ts, tl, tm = _merge_case(2)
+  full = dict(g, gt_mask=np.ones_like(g["gt_mask"]))
+  full["gt_labels"] = np.where(full["gt_mask"], np.maximum(g["gt_labels"], 0), -1).astype(np.int32)
+  boxes, labels, mask = _check_merge(full, tb, ts, tl, tm, 0.0)
+  np.testing.assert_array_equal(boxes, full["gt_boxes"])
+  np.testing.assert_array_equal(mask, full["gt_mask"])
+  boxes, labels, mask = _check_merge(g, tb, ts, tl, tm, 1.01)           # nothing is confident
+  np.testing.assert_array_equal(mask, g["gt_mask"])
+  np.testing.assert_array_equal(boxes, g["gt_boxes"])
+  # more candidates than free slots: the highest-scored fill them, the rest are dropped
+  g1, tb1, ts1, tl1, tm1 = _merge_case(3, k=8)
+  _, _, mask = _check_merge(g1, tb1, ts1, tl1, tm1, 0.0)
+  assert mask.all()
+
+
+def test_merge_teacher_labels_skips_same_class_gt_duplicates():
+  g, tb, ts, tl, tm = _merge_case(4)
+  gt = g["gt_boxes"]
+  tb[0, 0] = gt[0, 0] + np.array([0.1, 0, 0, 0, 0, 0, 0.05, 0, 0], np.float32)   # dup of GT 0 (class 0)
+  tl[0, 0], ts[0, 0] = 0, 0.99
+  tb[0, 1] = gt[0, 0]                                                               # same box, other class
+  tl[0, 1], ts[0, 1] = 1, 0.98
+  tb[1, 1] = gt[1, 0] + np.array([1.5, 0.8, 0, 0, 0, 0, 0.3, 0, 0], np.float32)   # small overlap, class 1
+  tl[1, 1], ts[1, 1] = 1, 0.97
+  tb[1, 2] = gt[1, 0]                                                               # dup of GT (1, 0)
+  tl[1, 2], ts[1, 2] = g["gt_labels"][1, 0], 0.96
+  assert _np_bev_iou(tb[0, 0], gt[0, 0]) > 0.5 and 0 < _np_bev_iou(tb[1, 1], gt[1, 0]) < 0.3
+  boxes, labels, _ = _check_merge(g, tb, ts, tl, tm, 0.0, 0.3)
+  assert not np.any(np.all(boxes[0][~g["gt_mask"][0]] == tb[0, 0], axis=-1))      # skipped
+  assert np.any(np.all(boxes[0][~g["gt_mask"][0]] == tb[0, 1], axis=-1))          # other class kept
+  assert np.any(np.all(boxes[1][~g["gt_mask"][1]] == tb[1, 1], axis=-1))          # low IoU kept
+  assert not np.any(np.all(boxes[1][~g["gt_mask"][1]] == tb[1, 2], axis=-1))
+  _check_merge(g, tb, ts, tl, tm, [0.5, 0.3], 0.3)
 
 
 def test_teacher_guided_init_narrowing():

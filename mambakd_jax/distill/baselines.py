@@ -15,7 +15,8 @@ Uniform API (what `distill/step.py` calls):
 `gt_boxes`, `gt_labels`, `gt_mask` are read). The registry `BASELINES` maps each method name to its
 module class; `make_baseline` builds it from `config.distill.baseline` knobs. `init_baseline` and
 `make_baseline_distill_step` are the training glue (state.params = {"detector", "kd"}); SparseKD's
-teacher-guided init (`sparsekd_init`) and label KD (`label_kd_thresh` of the step) live here too.
+teacher-guided init (`sparsekd_init`) and label KD (`merge_teacher_labels`, `label_kd_thresh` of
+the step) live here too; `sparsekd_options(config)` reads their knobs for the pipeline.
 
 BEV maps are `(B, H, W, C)` covering `config.data.point_cloud_range` (cell size = range / size, so
 any map resolution works). Facts about each method come from /work/shared/notes/kd-baselines.md.
@@ -24,7 +25,7 @@ any map resolution works). Facts about each method come from /work/shared/notes/
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
 import flax.linen as nn
 import jax
@@ -34,6 +35,7 @@ from flax import traverse_util
 
 from mambakd_jax.models.heads.targets import gaussian_radius
 from mambakd_jax.models.outputs import DetectorOutput, HeadOutput
+from mambakd_jax.ops.boxes import rotated_iou_bev
 from mambakd_jax.ops.voxels import SparseVoxels
 
 Array = jax.Array
@@ -323,17 +325,36 @@ def grouped_self_attention(x: Array, mask: Array, groups: Sequence[int]) -> Arra
 
 def merge_teacher_labels(gt_boxes: Array, gt_labels: Array, gt_mask: Array, t_boxes: Array,
                          t_scores: Array, t_labels: Array, t_mask: Array,
-                         score_thresh: Sequence[float]) -> Tuple[Array, Array, Array]:
-  """SparseKD label KD: put teacher boxes with score > per-class threshold into free GT slots.
+                         score_thresh: Union[float, Sequence[float]],
+                         gt_iou_thresh: Optional[float] = None) -> Tuple[Array, Array, Array]:
+  """SparseKD label KD: put confident teacher boxes into the free (padded) GT slots.
 
-  gt_*: (B, M, 9) / (B, M) / (B, M); t_*: (B, K, 9) / (B, K) / (B, K) / (B, K). GT rows are kept
-  in place; confident teacher boxes (highest score first) fill the padded slots until M is reached.
-  Returns new (boxes, labels, mask) with unchanged shapes.
+  A teacher box is a candidate when t_mask, t_labels >= 0 and t_scores > score_thresh (a scalar or
+  one threshold per class, indexed by the label) and, with `gt_iou_thresh`, it overlaps no real GT
+  box of the same class by rotated BEV IoU > gt_iou_thresh. SparseKD appends its teacher boxes to
+  the GT without this check; its CenterPoint targets tolerate a duplicate at an object's centre,
+  but our Hungarian-matched head would push a second query onto that object, so the step skips
+  them (`sparsekd_options`: default 0.1, a teacher box overlapping a same-class GT that much
+  describes that object). Real GT rows are never moved or overwritten; candidates, highest score
+  first (ties: lower index first), fill the free slots in slot order, and candidates beyond the
+  number of free slots are dropped (the lowest-scored ones). Static shapes throughout.
+
+  Args:
+    gt_boxes, gt_labels, gt_mask: (B, M, 9), (B, M) int, (B, M) bool padded GT.
+    t_boxes, t_scores, t_labels, t_mask: (B, K, 9), (B, K), (B, K) int, (B, K) bool decoded
+      teacher detections.
+  Returns:
+    (boxes (B, M, 9), labels (B, M), mask (B, M)); slots left empty keep their box, label -1.
   """
-  thr = jnp.asarray(score_thresh, jnp.float32)[jnp.clip(t_labels, 0, len(score_thresh) - 1)]
+  thr = jnp.atleast_1d(jnp.asarray(score_thresh, jnp.float32))
+  thr = thr[jnp.clip(t_labels, 0, thr.shape[0] - 1)]
   keep = t_mask & (t_labels >= 0) & (t_scores > thr)
-  m, k = gt_mask.shape[1], t_mask.shape[1]
-  order = jnp.argsort(jnp.where(keep, -t_scores, jnp.inf), axis=1)           # kept first
+  if gt_iou_thresh is not None:
+    iou = jax.vmap(rotated_iou_bev)(t_boxes[..., :7], gt_boxes[..., :7])        # (B, K, M)
+    same = gt_mask[:, None, :] & (gt_labels[:, None, :] == t_labels[:, :, None])
+    keep = keep & ~jnp.any(same & (iou > gt_iou_thresh), axis=-1)
+  k = t_mask.shape[1]
+  order = jnp.argsort(jnp.where(keep, -t_scores, jnp.inf), axis=1, stable=True)   # kept first
   t_boxes = jnp.take_along_axis(t_boxes, order[..., None], axis=1)
   t_labels = jnp.take_along_axis(t_labels, order, axis=1)
   keep = jnp.take_along_axis(keep, order, axis=1)
@@ -342,7 +363,6 @@ def merge_teacher_labels(gt_boxes: Array, gt_labels: Array, gt_mask: Array, t_bo
   take = (~gt_mask) & (free_rank < k) & jnp.take_along_axis(keep, src, axis=1)
   boxes = jnp.where(take[..., None], jnp.take_along_axis(t_boxes, src[..., None], axis=1), gt_boxes)
   labels = jnp.where(take, jnp.take_along_axis(t_labels, src, axis=1), gt_labels)
-  del m
   return boxes, jnp.where(take | gt_mask, labels, -1), take | gt_mask
 
 
@@ -782,15 +802,49 @@ def sparsekd_init(teacher_variables: Mapping[str, Any], student_variables: Mappi
   return out, counts
 
 
+class SparseKDOptions(NamedTuple):
+  """The training-side SparseKD knobs of `config.distill.baseline` (see `sparsekd_options`).
+
+  tgi: apply `sparsekd_init` to the student's initial variables. label_kd_thresh: per-class score
+  thresholds of label KD (None = off). gt_iou_thresh: teacher boxes overlapping a real same-class
+  GT by more than this BEV IoU are not added (None = keep them, SparseKD's literal rule).
+  """
+  tgi: bool
+  label_kd_thresh: Optional[Tuple[float, ...]]
+  gt_iou_thresh: Optional[float]
+
+
+def sparsekd_options(config: Any) -> SparseKDOptions:
+  """Reads `sparsekd_tgi`, `sparsekd_label_kd`, `sparsekd_score_thresh` (a float or one value per
+  class) and the optional `sparsekd_label_gt_iou` (default 0.1; a value >= 1 or < 0 = no check)."""
+  b = config.distill.baseline
+  num_classes = len(config.data.class_names)
+  thr = None
+  if bool(_knob(b, "sparsekd_label_kd", True)):
+    raw = _knob(b, "sparsekd_score_thresh", 0.6)
+    vals = [float(raw)] if np.ndim(raw) == 0 else [float(v) for v in raw]
+    if len(vals) == 1:
+      vals = vals * num_classes
+    if len(vals) != num_classes:
+      raise ValueError(f"sparsekd_score_thresh has {len(vals)} values for {num_classes} classes")
+    thr = tuple(vals)
+  iou = _knob(b, "sparsekd_label_gt_iou", 0.1)
+  iou = None if iou is None or not 0.0 <= float(iou) < 1.0 else float(iou)
+  return SparseKDOptions(bool(_knob(b, "sparsekd_tgi", True)), thr, iou)
+
+
 def make_baseline_distill_step(student_fns: Any, teacher_fns: Any, kd: Baseline,
                                lr_fn: Optional[Callable] = None,
-                               label_kd_thresh: Optional[Sequence[float]] = None) -> Callable:
+                               label_kd_thresh: Optional[Union[float, Sequence[float]]] = None,
+                               label_kd_gt_iou: Optional[float] = None) -> Callable:
   """step(state, teacher_variables, batch) -> (state, metrics) for a KD baseline; jit it.
 
   state.params = {"detector": student params, "kd": adapter variables}. The teacher runs in eval
   mode under stop_gradient; total = kd.det_loss_weight * L_det + L_kd. With `label_kd_thresh`
-  (SparseKD label KD, per-class score thresholds) the student's detection targets also contain
-  the teacher's confident decoded boxes (`merge_teacher_labels`); the KD masks use the real GT.
+  (SparseKD label KD, a score threshold or one per class) the student's detection targets also
+  contain the teacher's confident decoded boxes (`merge_teacher_labels`, skipping those over
+  `label_kd_gt_iou` BEV IoU with a same-class GT); the KD masks use the real GT. Metric
+  `kd_label_boxes` = teacher boxes added to the batch.
   """
   import optax  # local: keeps the loss functions above free of training imports
 
@@ -803,7 +857,7 @@ def make_baseline_distill_step(student_fns: Any, teacher_fns: Any, kd: Baseline,
       dets = teacher_fns.decode(t_out)
       boxes, labels, mask = merge_teacher_labels(batch["gt_boxes"], batch["gt_labels"], batch["gt_mask"],
                                                  dets.boxes, dets.scores, dets.labels, dets.mask,
-                                                 label_kd_thresh)
+                                                 label_kd_thresh, label_kd_gt_iou)
       s_batch.update(gt_boxes=boxes, gt_labels=labels, gt_mask=mask)
 
     def loss_of(params):

@@ -5,6 +5,7 @@ never appear as neighbours and produce zero output.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Optional, Sequence, Tuple
 
 import jax
@@ -156,14 +157,172 @@ def neighbor_table(coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[i
   return jnp.stack(out, axis=1).astype(jnp.int32)
 
 
+class PairTiles(NamedTuple):
+  """Compacted submanifold rulebook of an (N, K) neighbour table, in tiles of one offset each.
+
+  pairs: (max_tiles * T,) int32 flat pair ids `i * K + o` (output row i, kernel offset o, input
+    row `neighbors[i, o]`), grouped by offset and ascending in i inside a group; each group is
+    padded to a multiple of T with the sentinel `N * K`, so tile t (slots [t * T, (t + 1) * T))
+    belongs to the single offset `pairs[t * T] % K`. `max_tiles = ceil(N * K / T) + K` holds
+    every possible pair: the capacity can never overflow.
+  num_tiles: () int32 tiles in use (the loop trip count; work scales with the real pairs).
+  centre: (N,) bool rows whose centre neighbour is the row itself, done as one dense GEMM (any
+    other centre entry is an ordinary pair).
+  """
+
+  pairs: jax.Array
+  num_tiles: jax.Array
+  centre: jax.Array
+
+
+def pair_tile_rows(cin: int, cout: int) -> int:
+  """Rows T per pair tile: 2**15 / max(Cin, Cout) (~128 KiB float32 tiles), clipped to
+  [128, 1024]; the best of 128..1024 measured on CPU (docs/bench_sparse.txt)."""
+  t = max(1, (1 << 15) // max(int(cin), int(cout), 1))
+  return int(min(1024, max(128, 1 << (t.bit_length() - 1))))
+
+
+def pair_tiles(neighbors: jax.Array, tile_rows: int) -> PairTiles:
+  """`PairTiles` of an (N, K) neighbour table (K odd, centre column K // 2), T = tile_rows.
+
+  Cost: one cumsum over (N, K) and one scatter of N * K int32 (no sort).
+  """
+  n, kk = neighbors.shape
+  t_ = int(tile_rows)
+  c = kk // 2
+  nb = jnp.asarray(neighbors, jnp.int32)
+  rows = jnp.arange(n, dtype=jnp.int32)
+  centre = nb[:, c] == rows
+  valid = (nb >= 0).at[:, c].set((nb[:, c] >= 0) & ~centre)
+  tiles = (jnp.sum(valid, axis=0, dtype=jnp.int32) + t_ - 1) // t_   # (K,) tiles per offset
+  first_tile = jnp.cumsum(tiles) - tiles
+  rank = jnp.cumsum(valid, axis=0, dtype=jnp.int32) - 1               # position inside offset
+  max_tiles = -(-n * kk // t_) + kk
+  slot = jnp.where(valid, first_tile[None, :] * t_ + rank, max_tiles * t_)
+  flat = rows[:, None] * kk + jnp.arange(kk, dtype=jnp.int32)[None, :]
+  pairs = jnp.full((max_tiles * t_,), n * kk, jnp.int32).at[slot.reshape(-1)].set(
+      flat.reshape(-1), mode="drop", unique_indices=True)
+  return PairTiles(pairs, jnp.sum(tiles).astype(jnp.int32), centre)
+
+
+def _tile(pairs: jax.Array, nbr_ext: jax.Array, t: jax.Array, t_: int, kk: int):
+  """(offset, input rows, output rows) of tile t; padding slots map to row N (zero / dummy)."""
+  p = jax.lax.dynamic_slice_in_dim(pairs, t * t_, t_)
+  return p[0] % kk, nbr_ext[p], p // kk
+
+
+def _pair_conv_impl(t_, feat, w, pairs, nbr_ext, num_tiles, centre):
+  n, cin = feat.shape
+  kk, _, cout = w.shape
+  fpad = jnp.concatenate([feat, jnp.zeros((1, cin), feat.dtype)], axis=0)
+  out = jnp.dot(jnp.where(centre[:, None], feat, 0), w[kk // 2], preferred_element_type=jnp.float32)
+  out = jnp.concatenate([out, jnp.zeros((1, cout), jnp.float32)], axis=0)
+
+  def body(t, acc):
+    o, rin, rout = _tile(pairs, nbr_ext, t, t_, kk)
+    y = jnp.dot(fpad[rin], w[o], preferred_element_type=jnp.float32)
+    return acc.at[rout].add(y, indices_are_sorted=True)
+
+  return jax.lax.fori_loop(0, num_tiles, body, out)[:n]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _pair_conv(t_, feat, w, pairs, nbr_ext, num_tiles, centre):
+  """Gather-GEMM-scatter over the used pair tiles.
+
+  Args:
+    t_: static tile rows T.
+    feat: (N, Cin), zero on padded rows. w: (K, Cin, Cout), same dtype.
+    pairs, num_tiles, centre: from `pair_tiles`.
+    nbr_ext: (N * K + 1,) int32 flattened neighbour table with -1 -> N, plus a trailing N.
+  Returns:
+    (N, Cout) float32. The backward pass is a second tile loop (exact transpose, no scatter of
+    the whole gathered matrix): d feat by scatter-add per tile, d w[o] by one GEMM per tile.
+  """
+  return _pair_conv_impl(t_, feat, w, pairs, nbr_ext, num_tiles, centre)
+
+
+def _pair_conv_fwd(t_, feat, w, pairs, nbr_ext, num_tiles, centre):
+  out = _pair_conv_impl(t_, feat, w, pairs, nbr_ext, num_tiles, centre)
+  return out, (feat, w, pairs, nbr_ext, num_tiles, centre)
+
+
+def _pair_conv_bwd(t_, res, g):
+  feat, w, pairs, nbr_ext, num_tiles, centre = res
+  n, cin = feat.shape
+  kk, _, cout = w.shape
+  c = kk // 2
+  g = g.astype(jnp.float32)
+  fpad = jnp.concatenate([feat, jnp.zeros((1, cin), feat.dtype)], axis=0).astype(jnp.float32)
+  gpad = jnp.concatenate([g, jnp.zeros((1, cout), jnp.float32)], axis=0)
+  wf = w.astype(jnp.float32)
+  gc = jnp.where(centre[:, None], g, 0)
+  dfeat = jnp.concatenate([jnp.dot(gc, wf[c].T), jnp.zeros((1, cin), jnp.float32)], axis=0)
+  dw = jnp.zeros((kk, cin, cout), jnp.float32).at[c].set(jnp.dot(fpad[:n].T, gc))
+
+  def body(t, acc):
+    dfeat, dw = acc
+    o, rin, rout = _tile(pairs, nbr_ext, t, t_, kk)
+    x, gy = fpad[rin], gpad[rout]
+    dfeat = dfeat.at[rin].add(jnp.dot(gy, wf[o].T))
+    dw = jax.lax.dynamic_update_index_in_dim(dw, dw[o] + jnp.dot(x.T, gy), o, 0)
+    return dfeat, dw
+
+  dfeat, dw = jax.lax.fori_loop(0, num_tiles, body, (dfeat, dw))
+  return (dfeat[:n].astype(feat.dtype), dw.astype(w.dtype), None, None, None, None)
+
+
+_pair_conv.defvjp(_pair_conv_fwd, _pair_conv_bwd)
+
+
+def _gather_conv(feat, neighbors, w, row_chunk):
+  """Dense-table path: gather all K neighbours per row (N, K * Cin) and one GEMM, in row tiles."""
+  n, cin = feat.shape
+  kk = neighbors.shape[1]
+  padded = jnp.concatenate([feat, jnp.zeros((1, cin), feat.dtype)], axis=0)
+  idx = jnp.where(neighbors >= 0, neighbors, n)
+  w = w.reshape(kk * cin, -1)
+  if row_chunk is None:
+    # On CPU, tiles of ~4 MiB of gathered rows keep the gather in cache (~1.6x faster);
+    # accelerators take the whole gather + one GEMM.
+    row_chunk = max(64, (1 << 20) // (kk * cin)) if jax.default_backend() == "cpu" else n
+  row_chunk = max(1, min(int(row_chunk), n))
+  if row_chunk >= n:
+    return jnp.dot(padded[idx].reshape(n, kk * cin), w, preferred_element_type=jnp.float32)
+  steps = -(-n // row_chunk)
+  idx = jnp.concatenate([idx, jnp.full((steps * row_chunk - n, kk), n, idx.dtype)], axis=0)
+
+  @jax.checkpoint  # recompute the gathered tile in the backward pass instead of storing it
+  def tile(ix: jax.Array) -> jax.Array:
+    return jnp.dot(padded[ix].reshape(row_chunk, kk * cin), w, preferred_element_type=jnp.float32)
+
+  return jax.lax.map(tile, idx.reshape(steps, row_chunk, kk)).reshape(-1, w.shape[1])[:n]
+
+
+# Smallest N for which "auto" takes the pair-tile path on CPU (measured, docs/bench_sparse.txt).
+PAIR_MIN_ROWS = 1024
+
+
 def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel: jax.Array,
                 spatial_shape: Sequence[int], batch_size: int,
                 neighbors: Optional[jax.Array] = None, bias: Optional[jax.Array] = None,
-                row_chunk: Optional[int] = None) -> jax.Array:
+                row_chunk: Optional[int] = None, *, impl: str = "auto",
+                tile_rows: Optional[int] = None) -> jax.Array:
   """Submanifold sparse 3D convolution (cross-correlation, stride 1, 'same' padding).
 
   out[i] = sum_{kz,ky,kx} kernel[kz,ky,kx].T @ features[j] over neighbours j at
   (z+kz-c, y+ky-c, x+kx-c), c = k // 2, output only at the input's active sites.
+
+  Two exact implementations:
+    * "pairs": compacted rulebook (`pair_tiles`): the centre offset as one dense GEMM, the
+      other real (input, output, offset) pairs sorted by offset in tiles of T rows, then one
+      gather-GEMM-scatter per used tile in a loop whose trip count is the number of used tiles
+      (static shapes, capacity for all N * K pairs, so nothing can overflow). Work is
+      proportional to the real pairs (~9-11 of 27 per voxel on nuScenes) instead of N * 27.
+      Differentiable through a custom VJP (features and kernel); no forward-mode (jvp).
+    * "gather": gathers all K offsets per row into (N, K * Cin) and does one GEMM (in row tiles
+      of `row_chunk` on CPU).
+  "auto" takes "pairs" on CPU for N >= PAIR_MIN_ROWS, else "gather" (accelerators: "gather").
 
   Args:
     features: (N, Cin).
@@ -175,7 +334,10 @@ def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel:
     neighbors: optional (N, k^3) table from `neighbor_table` (reuse across layers on the same
       voxels).
     bias: optional (Cout,).
-    row_chunk: rows per gather-GEMM tile (None: ~4 MiB tiles on CPU, one tile elsewhere).
+    row_chunk: "gather" only: rows per gather-GEMM tile (None: ~4 MiB tiles on CPU, one tile
+      elsewhere).
+    impl: "auto", "pairs" or "gather".
+    tile_rows: "pairs" only: rows T per pair tile (None: `pair_tile_rows(Cin, Cout)`).
   Returns:
     (N, Cout); padded rows are zero.
   """
@@ -187,31 +349,28 @@ def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel:
     raise ValueError(f"kernel Cin={kernel.shape[3]} does not match features Cin={cin}")
   if coords.shape[0] != n:
     raise ValueError(f"coords rows {coords.shape[0]} != features rows {n}")
+  if impl not in ("auto", "pairs", "gather"):
+    raise ValueError(f"impl must be 'auto', 'pairs' or 'gather', got {impl!r}")
   cout = kernel.shape[4]
   if neighbors is None:
     neighbors = neighbor_table(coords, mask, spatial_shape, batch_size, k)
   if neighbors.shape != (n, k ** 3):
     raise ValueError(f"neighbors must be (N, k^3) = {(n, k ** 3)}, got {neighbors.shape}")
+  if impl == "auto":
+    impl = "pairs" if jax.default_backend() == "cpu" and n >= PAIR_MIN_ROWS else "gather"
   feat = jnp.where(mask[:, None], features, 0)
-  padded = jnp.concatenate([feat, jnp.zeros((1, cin), feat.dtype)], axis=0)
-  idx = jnp.where(neighbors >= 0, neighbors, n)
-  w = kernel.reshape(k ** 3 * cin, cout).astype(feat.dtype)
-  if row_chunk is None:
-    # On CPU, tiles of ~4 MiB of gathered rows keep the gather in cache (~1.6x faster);
-    # accelerators take the whole gather + one GEMM.
-    row_chunk = max(64, (1 << 20) // (k ** 3 * cin)) if jax.default_backend() == "cpu" else n
-  row_chunk = max(1, min(int(row_chunk), n))
-  if row_chunk >= n:
-    out = jnp.dot(padded[idx].reshape(n, k ** 3 * cin), w, preferred_element_type=jnp.float32)
+  w = kernel.reshape(k ** 3, cin, cout).astype(feat.dtype)
+  neighbors = jnp.asarray(neighbors, jnp.int32)
+  if impl == "pairs":
+    t_ = int(tile_rows) if tile_rows is not None else pair_tile_rows(cin, cout)
+    if t_ < 1:
+      raise ValueError(f"tile_rows must be >= 1, got {tile_rows}")
+    pt = pair_tiles(neighbors, t_)
+    nbr_ext = jnp.concatenate([jnp.where(neighbors >= 0, neighbors, n).reshape(-1),
+                               jnp.full((1,), n, jnp.int32)])
+    out = _pair_conv(t_, feat, w, pt.pairs, nbr_ext, pt.num_tiles, pt.centre)
   else:
-    steps = -(-n // row_chunk)
-    idx = jnp.concatenate([idx, jnp.full((steps * row_chunk - n, k ** 3), n, idx.dtype)], axis=0)
-
-    @jax.checkpoint  # recompute the gathered tile in the backward pass instead of storing it
-    def tile(ix: jax.Array) -> jax.Array:
-      return jnp.dot(padded[ix].reshape(row_chunk, k ** 3 * cin), w, preferred_element_type=jnp.float32)
-
-    out = jax.lax.map(tile, idx.reshape(steps, row_chunk, k ** 3)).reshape(-1, cout)[:n]
+    out = _gather_conv(feat, neighbors, w, row_chunk)
   out = out.astype(feat.dtype)
   if bias is not None:
     out = out + bias
