@@ -293,9 +293,10 @@ def _distill_config() -> ml_collections.ConfigDict:
   kb.sparsekd_hm_weight = 15.0      # cp-voxel-xs_sparsekd.yaml
   kb.sparsekd_reg_weight = 0.2
   kb.sparsekd_tgi = True            # teacher-guided init (first-N narrowing of the teacher) of the student
-  kb.sparsekd_label_kd = True       # teacher boxes above score_thresh fill the student's free GT slots;
-  #   optional knob sparsekd_label_gt_iou (default 0.1): skip those over this BEV IoU with a same-class GT
+  kb.sparsekd_label_kd = True       # teacher boxes above score_thresh fill the student's free GT slots
   kb.sparsekd_score_thresh = 0.6    # label KD: teacher score threshold (every class; [0.6]*3 in SparseKD)
+  kb.sparsekd_label_gt_iou = 0.1    # label KD: skip teacher boxes over this BEV IoU with a same-class GT
+                                    #   (>= 1 or < 0: no check, as SparseKD)
   kb.match_radius = 2.0             # heatmap cells: GT centre -> nearest query (reg / head KD)
   kb.pd_weight = 1.0
   kb.pd_num_voxels = 256            # PointDistiller: important voxels (paper PP: 6000)

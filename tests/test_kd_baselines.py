@@ -613,3 +613,135 @@ def test_sparsekd_init_uses_segments(tiny_config):
   idx = np.concatenate([sum(seg_t[:i]) + np.arange(n) for i, n in enumerate(seg_s)])
   np.testing.assert_allclose(out["params"]["head"]["kernel"], tv["params"]["head"]["kernel"][idx])
   assert counts["narrowed"] == 1
+
+
+# ------------------------------------------------------------------ SparseKD knobs in training
+
+
+def test_sparsekd_label_kd_step_threshold(tiny_config):
+  """Label KD in the jitted step: threshold 0 adds the confident teacher boxes, 1.01 adds none."""
+  import optax
+  import types
+  from mambakd_jax.models.heads.common import Detections
+  from mambakd_jax.train.state import TrainState
+  cfg = tiny_config
+  cfg.data.point_cloud_range = list(PC)
+  batch = {k: jnp.asarray(v) for k, v in dict(_gt(), points=jnp.ones((B, 4, 5))).items()}
+  s_fns, s_mod = _fns(3)
+  t_fns, t_mod = _fns(6)
+  t_boxes = np.tile(np.array([[1.0, 1.0, 0, 1.0, 1.0, 1.0, 0, 0, 0]], np.float32), (B, 3, 1))
+  t_boxes[:, :, 0] += np.arange(3)                                    # three distinct boxes
+  t_fns = types.SimpleNamespace(
+      apply=t_fns.apply, loss=t_fns.loss,
+      decode=lambda out: Detections(boxes=jnp.asarray(t_boxes), scores=jnp.tile(jnp.array([0.2, 0.9, 0.6]), (B, 1)),
+                                    labels=jnp.zeros((B, 3), jnp.int32), mask=jnp.ones((B, 3), bool)))
+  pos = lambda out, b: (jnp.mean(out.head.heatmap ** 2) + 0.01 * jnp.sum(b["gt_mask"]),
+                        {"num_pos": jnp.sum(b["gt_mask"])})      # stand-in: one positive per target
+  s_fns = types.SimpleNamespace(apply=s_fns.apply, loss=pos, decode=s_fns.decode)
+  s_vars = s_mod.init(jax.random.PRNGKey(0), batch, False)
+  t_vars = t_mod.init(jax.random.PRNGKey(1), batch, False)
+  kd = bl.make_baseline(cfg, "sparsekd")
+  state = TrainState.create({"detector": s_vars["params"], "kd": {}}, optax.adam(1e-2), jax.random.PRNGKey(3))
+  out = {}
+  for thr in (0.0, 1.01):
+    step = jax.jit(bl.make_baseline_distill_step(s_fns, t_fns, kd, label_kd_thresh=thr, label_kd_gt_iou=0.1))
+    out[thr] = jax.device_get(step(state, t_vars, batch)[1])
+  n_gt = int(np.sum(_gt()["gt_mask"]))
+  assert int(out[0.0]["kd_label_boxes"]) == 4 and int(out[0.0]["num_pos"]) == n_gt + 4   # 2 free slots each
+  assert int(out[1.01]["kd_label_boxes"]) == 0 and int(out[1.01]["num_pos"]) == n_gt
+  np.testing.assert_allclose(float(out[0.0]["loss_gt"]) - float(out[1.01]["loss_gt"]), 0.04, rtol=1e-4)
+  np.testing.assert_allclose(float(out[0.0]["loss_kd"]), float(out[1.01]["loss_kd"]), rtol=1e-6)  # KD: real GT
+
+
+def _cheap_init(fns, cache):
+  """ModelFns whose init draws N(0, 1) numpy values of the real variable shapes (no XLA init compile;
+  the shapes are traced once per entry of `cache`)."""
+  import dataclasses
+
+  def init(rng, batch):
+    if "shapes" not in cache:
+      cache["shapes"] = jax.eval_shape(fns.init, rng, batch)
+    shapes = cache["shapes"]
+    r = np.random.default_rng(np.asarray(jax.random.key_data(rng)).tolist())
+    return jax.tree.map(lambda x: jnp.asarray(r.normal(size=x.shape).astype(x.dtype)), shapes)
+
+  return dataclasses.replace(fns, init=init)
+
+
+def _tiny_sparsekd_setup(monkeypatch):
+  from mambakd_jax.bench.complexity import make_point_batch
+  from mambakd_jax.config import make_config
+  from mambakd_jax.train import loop
+  cfg = make_config("tiny", name="student", width_bb=0.5, width_dh=0.5)
+  cfg.distill.method = "sparsekd"
+  t_cfg = make_config("tiny", name="teacher")
+  rng = np.random.default_rng(0)
+  r = cfg.data.point_cloud_range
+  clouds = [np.stack([rng.uniform(r[0], r[3], 300), rng.uniform(r[1], r[4], 300), rng.uniform(-2, 0, 300),
+                      np.full(300, 5.0), np.zeros(300)], 1).astype(np.float32) for _ in range(2)]
+  boxes = [np.array([[3.0, 2.0, -1.0, 4.0, 1.8, 1.6, 0.3, 0, 0]], np.float32)] * 2
+  batch = make_point_batch(clouds, cfg, max_voxels=512, gt_boxes=boxes, gt_labels=[np.array([0])] * 2)
+
+  class _DS:
+    def __len__(self):
+      return 2
+
+    def get_batch(self, idx, epoch, rng=None):
+      return {k: v[:len(idx)].copy() for k, v in batch.items()}
+
+  real_fns = loop.detector_fns
+  caches = {}
+  monkeypatch.setattr(loop, "detector_fns", lambda c: _cheap_init(
+      real_fns(c), caches.setdefault(c.model.to_json_best_effort(), {})))
+  t_vars = loop.detector_fns(t_cfg).init(jax.random.PRNGKey(5), _DS().get_batch([0], 0))
+  return cfg, t_cfg, t_vars, _DS()
+
+
+def test_sparsekd_pipeline_knobs(tmp_path, monkeypatch):
+  """distill_student("sparsekd"): sparsekd_tgi switches the teacher-guided init, the label-KD knobs
+  reach the step. The loop is replaced by one that only builds the initial state (no step compile)
+  and the detectors' init by numpy draws of the real shapes (TGI only reads shapes and values)."""
+  from mambakd_jax import pipeline
+  from mambakd_jax.train import loop
+  cfg, t_cfg, t_vars, ds = _tiny_sparsekd_setup(monkeypatch)
+  seen = {}
+  real_step = bl.make_baseline_distill_step
+
+  def record_step(*args, **kwargs):
+    seen["step_kwargs"] = kwargs
+    return real_step(*args, **kwargs)
+
+  def fake_loop(**kw):
+    seen["state"] = kw["make_state"]()
+    return loop.LoopResult(state=seen["state"], history=[], steps_run=0, resumed_from=None, last_metrics={})
+
+  monkeypatch.setattr(bl, "make_baseline_distill_step", record_step)
+  monkeypatch.setattr(loop, "run_loop", fake_loop)
+  monkeypatch.setattr(bl, "init_baseline", lambda *a: {})    # SparseKD has no adapter (skips 2 traces)
+  # distill_student's keys: PRNGKey(seed + 1) split in (init, adapter, state)
+  p_rng = jax.random.split(jax.random.PRNGKey(int(cfg.train.seed) + 1), 3)[0]
+  plain = loop.detector_fns(cfg).init(p_rng, ds.get_batch([0], 0))
+  states = {}
+  for tgi in (False, True):
+    cfg.distill.baseline.sparsekd_tgi = tgi
+    pipeline.distill_student(cfg, t_cfg, t_vars, str(tmp_path / f"tgi{tgi}"), ds, ds)
+    states[tgi] = seen["state"]
+  leaves = lambda tree: jax.tree.leaves(jax.device_get(tree))
+  for a, b in zip(leaves(states[False].params["detector"]), leaves(plain["params"])):
+    np.testing.assert_array_equal(a, b)
+  guided, counts = bl.sparsekd_init(t_vars, plain, t_cfg.model, cfg.model)
+  assert counts["narrowed"] > 0
+  for a, b in zip(leaves(states[True].params["detector"]), leaves(guided["params"])):
+    np.testing.assert_array_equal(a, b)
+  assert any(not np.array_equal(a, b) for a, b in zip(leaves(states[True].params["detector"]),
+                                                      leaves(plain["params"])))
+  n_cls = len(cfg.data.class_names)
+  assert seen["step_kwargs"] == {"label_kd_thresh": (0.6,) * n_cls, "label_kd_gt_iou": 0.1}
+  monkeypatch.setattr(loop, "run_loop", lambda **kw: loop.LoopResult(None, [], 0, None, {}))
+  monkeypatch.setattr(pipeline, "variables_of", lambda state: {})
+  cfg.distill.baseline.sparsekd_score_thresh = 0.0
+  pipeline.distill_student(cfg, t_cfg, t_vars, str(tmp_path / "thr0"), ds, ds)
+  assert seen["step_kwargs"]["label_kd_thresh"] == (0.0,) * n_cls
+  cfg.distill.baseline.sparsekd_label_kd = False
+  pipeline.distill_student(cfg, t_cfg, t_vars, str(tmp_path / "off"), ds, ds)
+  assert seen["step_kwargs"]["label_kd_thresh"] is None
