@@ -9,10 +9,15 @@ Methods of `hungarian_assign`:
 
 The "jax" solver works on the static (L, R) orientation with L <= R ("left" = the statically
 smaller side, transposing when P > G) and augments min(#valid rows, #valid cols) times. Every
-augmentation is one multi-source Dijkstra from all free valid left vertices at once (a super-source),
-so whichever side has fewer *valid* entries, each step adds one matched pair and the matching stays
-minimum-cost for its size (the successive-shortest-path invariant). Loop counts are dynamic
-(`lax.while_loop`) but bounded by the static shape, so corrupt inputs can never hang it.
+augmentation is one multi-source Dijkstra from all free valid left vertices at once (a
+super-source), so whichever side has fewer *valid* entries, each step adds one matched pair and the
+matching stays minimum-cost for its size (the successive-shortest-path invariant). Loop counts are
+dynamic (`lax.while_loop`: at most min(L, R) augmentations, R + 1 Dijkstra steps and L path flips
+each), so no input can hang it. Under vmap a loop runs until the slowest sample is done.
+Free left vertices keep dual 0, so an augmentation starts from one int32 min over the cost's
+order key (O(L R), no float work) and each Dijkstra step costs O(R). On a 2-core CPU
+(benchmarks/assign.py) a vmapped batch of 2 at P=200, G=128 with 40 valid columns runs in
+about 1.5 ms (about 1 ms with scipy), 8-11 ms with all 128 valid; compiling it costs ~2 s CPU.
 
 Costs go through `stop_gradient`: no gradient flows through the assignment.
 
@@ -20,10 +25,11 @@ Numerics of "jax": float32 throughout, ties broken deterministically (lowest ind
 entries are kept apart from finite ones as a lexicographic pair (tier, value): NaN / +inf are
 tier +1 (more expensive than any finite cost), -inf is tier -1 (cheaper than any finite cost),
 finite costs are tier 0. The optimum therefore first minimises (#NaN/+inf - #(-inf)) among the
-assigned entries, then the sum of the finite ones, exactly as scipy does on `_host_lsa`'s float64
-matrix where they are replaced by +-1e8 (as long as finite costs are far below 1e8), but without
-the float32 rounding that a 1e8 entry would inflict on the O(1) costs around it. Finite costs
-beyond +-1e30 are clipped (to keep the potentials finite).
+assigned entries, then the sum of the finite ones: the same optimum as scipy's on `_host_lsa`'s
+float64 matrix, where they are replaced by +-1e8, whenever the finite costs sum to well below 1e8,
+but without the float32 rounding that a 1e8 entry would inflict on the O(1) costs around it.
+Finite costs beyond +-1e30 are clipped (to keep the potentials finite). Finite costs of very
+different magnitudes (1e6 next to 1e-3) are resolved only to float32 precision.
 """
 
 from __future__ import annotations
@@ -67,12 +73,21 @@ def _lex_lt(ah: jax.Array, al: jax.Array, bh: jax.Array, bl: jax.Array) -> jax.A
 
 
 def _split_cost(cost: jax.Array) -> Tuple[jax.Array, jax.Array]:
-  """cost (...) float -> (tier int32, value float32): finite c -> (0, c), NaN/+inf -> (1, 0), -inf -> (-1, 0)."""
+  """cost (...) -> (tier int32, value float32): finite c -> (0, c), NaN/+inf -> (1, 0), -inf -> (-1, 0)."""
   c = cost.astype(jnp.float32)
   finite = jnp.isfinite(c)
   tier = jnp.where(finite, 0, jnp.where(c == -jnp.inf, -1, 1)).astype(jnp.int32)
   value = jnp.where(finite, jnp.clip(c, -_CLIP, _CLIP), 0.0)
   return tier, value
+
+
+def _order_key(tier: jax.Array, value: jax.Array) -> jax.Array:
+  """int32 key with the lexicographic order of (tier, value) for `_split_cost`'s output."""
+  value = jnp.where(value == 0, 0.0, value)  # -0.0 -> +0.0
+  bits = jax.lax.bitcast_convert_type(value, jnp.int32)
+  key = jnp.where(bits < 0, bits ^ jnp.int32(0x7FFFFFFF), bits)  # monotone in the float
+  imax = jnp.iinfo(jnp.int32).max
+  return jnp.where(tier > 0, imax - 1, jnp.where(tier < 0, -imax, key))
 
 
 def _ssp_match(ch: jax.Array, cl: jax.Array, lv: jax.Array, rv: jax.Array) -> jax.Array:
@@ -91,58 +106,60 @@ def _ssp_match(ch: jax.Array, cl: jax.Array, lv: jax.Array, rv: jax.Array) -> ja
   """
   n_left, n_right = ch.shape
   big = jnp.int32(_INF_TIER)
-  pair = lv[:, None] & rv[None, :]
+  imax = jnp.iinfo(jnp.int32).max
   n_aug = jnp.minimum(jnp.sum(lv), jnp.sum(rv)).astype(jnp.int32)
+  lefts = jnp.arange(n_left, dtype=jnp.int32)
+  rights = jnp.arange(n_right, dtype=jnp.int32)
+  # One int32 per entry, ordered like the cost; invalid left vertices never win a minimum.
+  key = jnp.where(lv[:, None], _order_key(ch, cl), imax)
 
-  # u = 0, v = lexicographic minimum over the valid entries: all reduced costs start >= 0.
-  h0 = jnp.min(jnp.where(pair, ch, big))
-  l0 = jnp.min(jnp.where(pair & (ch == h0), cl, jnp.inf))
-  h0 = jnp.where(h0 == big, 0, h0)
-  l0 = jnp.where(jnp.isfinite(l0), l0, 0.0)
+  # u = 0, v = the minimum over the valid entries: all reduced costs start >= 0.
+  kmin = jnp.min(jnp.where(rv[None, :], key, imax))
+  first = jnp.argmax((key == kmin) & rv[None, :])  # flat index of one minimal entry
+  h0 = jnp.where(kmin == imax, 0, ch.reshape(-1)[first])
+  l0 = jnp.where(kmin == imax, 0.0, cl.reshape(-1)[first])
   state0 = (jnp.int32(0), jnp.full((n_left,), -1, jnp.int32), jnp.full((n_right,), -1, jnp.int32),
             jnp.zeros((n_left,), jnp.int32), jnp.zeros((n_left,), jnp.float32),
             jnp.full((n_right,), h0, jnp.int32), jnp.full((n_right,), l0, jnp.float32))
 
   def augment(state):
     k, match_l, match_r, uh, ul, vh, vl = state
-    free_r = match_r < 0
-    # Distances to the right vertices straight from the free left vertices (distance 0).
-    src = (lv & (match_l < 0))[:, None] & rv[None, :]
-    rh = jnp.where(src, ch - uh[:, None] - vh[None, :], big)
-    rl = cl - ul[:, None] - vl[None, :]
-    dh = jnp.min(rh, axis=0)
-    rl = jnp.where(rh == dh[None, :], rl, jnp.inf)
-    pred = jnp.argmin(rl, axis=0).astype(jnp.int32)
-    dl = jnp.min(rl, axis=0)
-    dl = jnp.where(jnp.isfinite(dl), dl, 0.0)
+    free_r = (match_r < 0) & rv
+    # Free left vertices have u = 0: the distance of right vertex b straight from the sources is
+    # its cheapest entry over the free left vertices, minus v(b).
+    kf = jnp.where((match_l < 0)[:, None], key, imax)
+    kmin = jnp.min(kf, axis=0)
+    pred = jnp.min(jnp.where(kf == kmin[None, :], lefts[:, None], n_left - 1), axis=0)
+    dh = jnp.where(rv, ch[pred, rights] - vh, big)
+    dl = cl[pred, rights] - vl
 
     # Dijkstra over the right vertices; a popped matched vertex relaxes through its partner's row.
     def dij_cond(s):
-      found, steps = s[0], s[1]
-      return (~found) & (steps < n_right)
+      return ~s[0]
 
     def dij_body(s):
-      _, steps, dh, dl, pred, visited, _, _, _ = s
+      _, dh, dl, pred, visited, _, _, _ = s
       cand = rv & ~visited
       hh = jnp.where(cand, dh, big)
       mh = jnp.min(hh)
-      ll = jnp.where(cand & (hh == mh), dl, jnp.inf)
+      ll = jnp.where(hh == mh, dl, jnp.inf)
       ml = jnp.min(ll)
-      best = (ll == ml) & (hh == mh) & cand
       # Among equally near vertices prefer a free one: the search ends there.
-      b = jnp.argmax(best.astype(jnp.int32) * (1 + free_r.astype(jnp.int32))).astype(jnp.int32)
-      found = free_r[b]
+      best = (hh == mh) & (ll == ml)
+      b = jnp.argmax(jnp.where(best, 1 + free_r.astype(jnp.int32), 0)).astype(jnp.int32)
+      found = free_r[b] | (mh >= big)  # (mh >= big: nothing left to pop, only on corrupt input)
       a = jnp.maximum(match_r[b], 0)
+      visited = visited | (rights == b)
       nh = mh + ch[a] - uh[a] - vh
       nl = ml + cl[a] - ul[a] - vl
-      visited = visited.at[b].set(True)
-      upd = (~found) & rv & (~visited) & _lex_lt(nh, nl, dh, dl)
-      return (found, steps + 1, jnp.where(upd, nh, dh), jnp.where(upd, nl, dl),
-              jnp.where(upd, match_r[b], pred), visited, b, mh, ml)
+      upd = (~found) & cand & (rights != b) & _lex_lt(nh, nl, dh, dl)
+      return (found, jnp.where(upd, nh, dh), jnp.where(upd, nl, dl), jnp.where(upd, a, pred),
+              visited, b, mh, ml)
 
-    s = (jnp.bool_(False), jnp.int32(0), dh, dl, pred, jnp.zeros((n_right,), bool), jnp.int32(0),
-         jnp.int32(0), jnp.float32(0.0))
-    _, _, dh, dl, pred, _, sink, sh, sl = jax.lax.while_loop(dij_cond, dij_body, s)
+    s = (jnp.bool_(False), dh, dl, pred, jnp.zeros((n_right,), bool), jnp.int32(0), jnp.int32(0),
+         jnp.float32(0.0))
+    _, dh, dl, pred, _, sink, sh, sl = jax.lax.while_loop(dij_cond, dij_body, s)
+    sink = jnp.where(free_r[sink], sink, -1)  # no path (only on corrupt input): skip the flip
 
     # Potentials: v += min(d, D), u(matched a) -= min(d(partner), D), free left u stay 0.
     lt = _lex_lt(dh, dl, sh, sl)
@@ -155,15 +172,15 @@ def _ssp_match(ch: jax.Array, cl: jax.Array, lv: jax.Array, rv: jax.Array) -> ja
     vh = vh + mh
     vl = vl + mlow
 
-    # Flip the path back from the sink to its free left start.
+    # Flip the path back from the sink to its free left start (at most L pairs).
     def flip_cond(f):
-      return (f[0] >= 0) & (f[3] <= n_left)
+      return (f[0] >= 0) & (f[3] < n_left)
 
     def flip_body(f):
       b, match_l, match_r, steps = f
       a = pred[b]
       nb = match_l[a]
-      return nb, match_l.at[a].set(b), match_r.at[b].set(a), steps + 1
+      return (nb, jnp.where(lefts == a, b, match_l), jnp.where(rights == b, a, match_r), steps + 1)
 
     _, match_l, match_r, _ = jax.lax.while_loop(
         flip_cond, flip_body, (sink, match_l, match_r, jnp.int32(0)))
@@ -181,7 +198,8 @@ def _jax_assign(cost: jax.Array, row_mask: jax.Array, col_mask: jax.Array) -> ja
     return _ssp_match(ch.T, cl.T, col_mask, row_mask)
   match_r = _ssp_match(ch, cl, row_mask, col_mask)  # (G,) row per column
   col_of_row = jnp.full((p + 1,), -1, jnp.int32)
-  col_of_row = col_of_row.at[jnp.where(match_r >= 0, match_r, p)].set(jnp.arange(g, dtype=jnp.int32))
+  rows = jnp.where(match_r >= 0, match_r, p)  # unmatched columns write to the dropped slot p
+  col_of_row = col_of_row.at[rows].set(jnp.arange(g, dtype=jnp.int32))
   return col_of_row[:p]
 
 
@@ -208,7 +226,8 @@ def hungarian_assign(cost: jax.Array, row_mask: Optional[jax.Array] = None,
   row_mask = jnp.ones((p,), bool) if row_mask is None else jnp.asarray(row_mask, bool)
   col_mask = jnp.ones((g,), bool) if col_mask is None else jnp.asarray(col_mask, bool)
   if row_mask.shape != (p,) or col_mask.shape != (g,):
-    raise ValueError(f"row_mask/col_mask must have shapes ({p},)/({g},), got {row_mask.shape}/{col_mask.shape}")
+    raise ValueError(f"row_mask/col_mask must have shapes ({p},)/({g},), "
+                     f"got {row_mask.shape}/{col_mask.shape}")
   cost = jax.lax.stop_gradient(cost)
   if p == 0 or g == 0:
     return jnp.full((p,), -1, jnp.int32)
