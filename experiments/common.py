@@ -17,6 +17,12 @@ if REPO not in sys.path:
 SHARED_DATA = os.path.normpath(os.path.join(REPO, "..", "shared", "data"))
 
 
+def enable_cache() -> None:
+  """The persistent XLA cache of the main command (MAMBAKD_XLA_CACHE): seeds and methods share compiles."""
+  from mambakd_jax.compile_cache import enable_compilation_cache
+  enable_compilation_cache()
+
+
 def load_config(name: str, scale: str = "demo"):
   """`configs/<name>.py:get_config(scale)` (name may also be a path); see pipeline.load_config_file."""
   from mambakd_jax.pipeline import load_config_file
@@ -198,7 +204,8 @@ def add_common_args(p) -> None:
 
 
 def configure(name: str, args) -> Any:
-  """configs/<name>.py at args.scale with the CLI overrides applied."""
+  """configs/<name>.py at args.scale with the CLI overrides applied (and the XLA cache switched on)."""
+  enable_cache()
   cfg = load_config(name, args.scale)
   if args.data_root:
     cfg.data.root = args.data_root

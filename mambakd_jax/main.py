@@ -34,6 +34,8 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
+from mambakd_jax.compile_cache import enable_compilation_cache
+
 MODES = ("run", "params", "complexity", "train", "distill", "eval", "predict", "export")
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (configs/*.py[:scale]).",
@@ -176,20 +178,6 @@ def mode_export(config, workdir: str) -> Dict[str, Any]:
   return {"mode": "export", "config": config.name, "checkpoint_dir": d, "step": step, "artifact": out}
 
 
-def _enable_compilation_cache() -> None:
-  """Persistent XLA cache (MAMBAKD_XLA_CACHE, default ~/.cache/mambakd_jax/xla; "" disables) so that
-  re-runs skip most compilation."""
-  import jax
-  path = os.environ.get("MAMBAKD_XLA_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "mambakd_jax", "xla"))
-  if path:
-    try:
-      os.makedirs(path, exist_ok=True)
-      jax.config.update("jax_compilation_cache_dir", path)
-      jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    except Exception as e:  # a read-only home must not stop the run
-      warnings.warn(f"persistent compilation cache disabled: {e}")
-
-
 def main(argv) -> None:
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments {argv[1:]}")
@@ -204,7 +192,7 @@ def main(argv) -> None:
     raise app.UsageError(str(e)) from e
   workdir = os.path.abspath(_WORKDIR.value or os.path.join("workdir", str(config.name)))
   mode = _MODE.value
-  _enable_compilation_cache()
+  enable_compilation_cache()
   if mode == "params":
     result = mode_params(config)
   elif mode == "complexity":

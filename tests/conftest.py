@@ -19,3 +19,15 @@ settings.load_profile("ci")
 def tiny_config():
   from mambakd_jax.config import make_config
   return make_config("tiny", name="tiny")
+
+
+def _shared_compilation_cache() -> None:
+  """One persistent XLA cache for the whole test session (all xdist workers and the `main` subprocesses):
+  tests that build the same tiny detectors load each other's executables instead of recompiling."""
+  import tempfile
+  path = os.environ.setdefault("MAMBAKD_XLA_CACHE", os.path.join(tempfile.gettempdir(), "mambakd_jax_test_xla"))
+  from mambakd_jax.compile_cache import enable_compilation_cache
+  enable_compilation_cache(path)
+
+
+_shared_compilation_cache()
