@@ -25,6 +25,8 @@ for cand in (os.getcwd(), os.path.dirname(os.getcwd())):
 os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np
 import jax, jax.numpy as jnp
+from mambakd_jax.compile_cache import enable_compilation_cache
+enable_compilation_cache()   # persistent XLA cache ($MAMBAKD_XLA_CACHE): re-running a cell skips recompiling
 SCALE = os.environ.get("MAMBAKD_NOTEBOOK_SCALE", "tiny")
 WORKDIR = os.environ.get("MAMBAKD_NOTEBOOK_WORKDIR") or tempfile.mkdtemp(prefix="mambakd_nb_")
 os.makedirs(WORKDIR, exist_ok=True)
