@@ -1,15 +1,20 @@
 """Benchmark of the sparse voxel core on this machine (a script, not a test).
 
-  python benchmarks/sparse.py [--repeats 5] [--out /tmp/bench_sparse.txt]
+  python benchmarks/sparse.py [--repeats 5] [--out /tmp/bench_sparse.txt] [--quick]
 
 1. `voxelize` on the real nuScenes frame (1 sweep) and on a 10-sweep cloud made of that frame
    plus 9 jittered copies (~350k points), range [-54,-54,-5,54,54,3], voxel [0.3,0.3,0.25], vs a
    naive per-point Python loop (run on the 1-sweep frame only; it is slow) and the spconv 2.3.8
    `PointToVoxel` CPU figure measured for the issue (~12 ms on 300k points).
 2. `subm_conv3d` (jitted) at ~20k and ~30k voxels of that cloud in the 32x360x360 grid,
-   C = 64 and 128, with the neighbour table built inside and cached, vs a naive numpy
+   C = 64 and 128, with the neighbour table built inside and cached: both implementations in
+   the same run, repeats interleaved ("gather": all 27 offsets per voxel + one GEMM, the old
+   path; "pairs": compacted rulebook tiles, the CPU default), forward and forward+backward
+   (grad of a sum of squares w.r.t. features and kernel), vs a naive numpy
    gather-GEMM-scatter over a dense lookup table (spconv's rulebook algorithm, on real pairs
    only) and spconv's quoted CPU figures (~25-30 ms with rulebook, ~15 ms cached, C=64, 20k).
+   Unless --quick: the evidence for the "auto" rule (small N, a solid block where every
+   neighbour exists) and for `pair_tile_rows` (tile sizes 256..2048 at C = 16, 64, 128).
 
 3. LION window grouping of the whole 10-sweep voxel set (one direction, identity-like fn).
 
@@ -95,21 +100,32 @@ def host_time(fn: Callable[[], object], repeats: int) -> Tuple[float, float]:
   return best * 1e3, peak / 2 ** 20
 
 
-def jit_time(fn, args, repeats: int) -> Tuple[float, float]:
-  """(best wall time in ms of the compiled fn, XLA peak estimate in MiB)."""
-  jf = jax.jit(fn)
-  compiled = jf.lower(*args).compile()
+def _compile(fn, args):
+  compiled = jax.jit(fn).lower(*args).compile()
   mem = compiled.memory_analysis()
   mib = float("nan")
   if mem is not None:
     mib = (mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes) / 2 ** 20
   jax.block_until_ready(compiled(*args))
-  best = math.inf
+  return compiled, mib
+
+
+def jit_time(fn, args, repeats: int) -> Tuple[float, float]:
+  """(best wall time in ms of the compiled fn, XLA peak estimate in MiB)."""
+  (ms,), (mib,) = jit_times([fn], args, repeats)
+  return ms, mib
+
+
+def jit_times(fns, args, repeats: int) -> Tuple[List[float], List[float]]:
+  """Best wall ms and XLA peak MiB of each fn, repeats interleaved (fair under a varying load)."""
+  comp = [_compile(f, args) for f in fns]
+  best = [math.inf] * len(fns)
   for _ in range(repeats):
-    t = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
-    best = min(best, time.perf_counter() - t)
-  return best * 1e3, mib
+    for i, (c, _) in enumerate(comp):
+      t = time.perf_counter()
+      jax.block_until_ready(c(*args))
+      best[i] = min(best[i], time.perf_counter() - t)
+  return [b * 1e3 for b in best], [m for _, m in comp]
 
 
 def naive_conv(feats: np.ndarray, coords: np.ndarray, kernel: np.ndarray) -> np.ndarray:
@@ -134,6 +150,7 @@ def main() -> None:
   ap = argparse.ArgumentParser()
   ap.add_argument("--repeats", type=int, default=5)
   ap.add_argument("--out", default="/tmp/bench_sparse.txt")
+  ap.add_argument("--quick", action="store_true", help="skip the rule-check and tile-size sections")
   args = ap.parse_args()
   rows: List[str] = []
 
@@ -141,6 +158,7 @@ def main() -> None:
     print(line, flush=True)
     rows.append(line)
 
+  t_start = time.perf_counter()
   load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
   emit(f"machine: {platform.machine()} {platform.processor() or ''} | {os.cpu_count()} CPUs | "
        f"jax {jax.__version__} on {jax.devices()[0].platform} | numpy {np.__version__} | "
@@ -174,8 +192,12 @@ def main() -> None:
 
   emit("")
   emit("subm_conv3d 3x3x3 (jit, float32) in a 32x360x360 grid; voxels = first N of the 10-sweep cloud")
-  emit(f"{'N':>7}{'C':>5}{'nbr/vox':>8}{'table ms':>10}{'conv+table ms':>14}{'conv cached ms':>15}"
-       f"{'peak MiB':>9}{'naive np ms':>12}{'naive/ours':>11}{'spconv ms':>10}{'cached/spconv':>14}{'max|err|':>10}")
+  emit("  gather = old path (all 27 offsets, one GEMM); pairs = compacted rulebook (CPU default);")
+  emit("  fwd / f+b = forward / forward+backward with the neighbour table cached; +table = forward")
+  emit("  with the table built inside (auto path); speedup = gather / pairs")
+  emit(f"{'N':>7}{'C':>5}{'nbr/vox':>8}{'table':>7}{'+table':>8}{'gather fwd':>11}{'pairs fwd':>10}"
+       f"{'speedup':>8}{'gather f+b':>11}{'pairs f+b':>10}{'speedup':>8}{'MiB g/p':>10}{'naive np':>9}"
+       f"{'spconv':>7}{'pairs/spconv':>13}{'max|err| g/p':>18}")
   rng = np.random.default_rng(0)
   for n in (20_000, 30_000):
     with warnings.catch_warnings():  # capacity N is meant to cut the voxel set here
@@ -191,20 +213,77 @@ def main() -> None:
       feats = rng.normal(size=(n, c)).astype(np.float32)
       kernel = (rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32)
       fj, kj = jnp.asarray(feats), jnp.asarray(kernel)
-      full_ms, full_mib = jit_time(lambda f, k, cc, m: sparse.subm_conv3d(f, cc, m, k, SHAPE, 1),
-                                   (fj, kj, cj, mj), args.repeats)
-      cached_ms, cached_mib = jit_time(
-          lambda f, k, cc, m, nb: sparse.subm_conv3d(f, cc, m, k, SHAPE, 1, neighbors=nb),
-          (fj, kj, cj, mj, nbr), args.repeats)
-      ours = np.asarray(sparse.subm_conv3d(fj, cj, mj, kj, SHAPE, 1, neighbors=nbr))
+      full_ms, _ = jit_time(lambda f, k, cc, m: sparse.subm_conv3d(f, cc, m, k, SHAPE, 1), (fj, kj, cj, mj),
+                            args.repeats)
+
+      def conv(impl):
+        return lambda f, k, nb: sparse.subm_conv3d(f, cj, mj, k, SHAPE, 1, neighbors=nb, impl=impl)
+
+      def grad(impl):
+        return jax.grad(lambda f, k, nb: jnp.sum(conv(impl)(f, k, nb) ** 2), argnums=(0, 1))
+
+      (g_f, p_f, g_b, p_b), mibs = jit_times([conv("gather"), conv("pairs"), grad("gather"), grad("pairs")],
+                                              (fj, kj, nbr), args.repeats)
       t = time.perf_counter()
       ref = naive_conv(feats, coords[mask], kernel)
       naive_ms = (time.perf_counter() - t) * 1e3
-      err = float(np.max(np.abs(ours[mask] - ref)))
+      errs = [float(np.max(np.abs(np.asarray(conv(i)(fj, kj, nbr))[mask] - ref))) for i in ("gather", "pairs")]
       spc = 15.0 * (n / 20_000) * (c / 64) ** 2  # cached spconv, scaled by work
-      emit(f"{n:7d}{c:5d}{per_vox:8.1f}{tab_ms:10.1f}{full_ms:14.1f}{cached_ms:15.1f}{max(full_mib, cached_mib):9.0f}"
-           f"{naive_ms:12.0f}{naive_ms / cached_ms:11.2f}{spc:10.1f}{cached_ms / spc:14.2f}{err:10.2e}")
+      emit(f"{n:7d}{c:5d}{per_vox:8.1f}{tab_ms:7.1f}{full_ms:8.1f}{g_f:11.1f}{p_f:10.1f}{g_f / p_f:8.2f}"
+           f"{g_b:11.1f}{p_b:10.1f}{g_b / p_b:8.2f}{f'{mibs[0]:.0f}/{mibs[1]:.0f}':>10}{naive_ms:9.0f}"
+           f"{spc:7.1f}{p_f / spc:13.2f}{f'{errs[0]:.1e}/{errs[1]:.1e}':>18}")
   emit("")
+  if not args.quick:
+    emit("subm_conv3d rule checks (cached table, fwd / f+b ms, gather vs pairs at the default tile rows)")
+    emit(f"{'set':<22}{'N':>7}{'C':>5}{'nbr/vox':>8}{'gather fwd':>11}{'pairs fwd':>10}{'gather f+b':>11}"
+         f"{'pairs f+b':>10}")
+    cases = []
+    for n in (256, 1024, 4096):
+      with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = voxelize(sweeps, PCR, VS, n)
+      cases.append((f"nuScenes first {n}", np.concatenate([np.zeros((n, 1), np.int32), res.coords], 1), res.mask,
+                    SHAPE))
+    s3 = 27  # a solid 27^3 block: every neighbour present (worst case for the rulebook)
+    g = np.stack(np.meshgrid(*[np.arange(s3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    cases.append(("solid 27^3 block", np.concatenate([np.zeros((len(g), 1), int), g], 1).astype(np.int32),
+                  np.ones(len(g), bool), (s3, s3, s3)))
+    for name, coords, mask, shape in cases:
+      cj, mj = jnp.asarray(coords), jnp.asarray(mask)
+      nbr = jax.jit(lambda c, m, shape=shape: sparse.neighbor_table(c, m, shape, 1))(cj, mj)
+      per_vox = float(np.mean(np.sum(np.asarray(nbr) >= 0, axis=1)[mask]))
+      for c in (16, 64):
+        fj = jnp.asarray(rng.normal(size=(len(mask), c)).astype(np.float32))
+        kj = jnp.asarray((rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32))
+
+        def conv(impl, cj=cj, mj=mj, shape=shape):
+          return lambda f, k, nb: sparse.subm_conv3d(f, cj, mj, k, shape, 1, neighbors=nb, impl=impl)
+
+        fns = [conv("gather"), conv("pairs")]
+        fns += [jax.grad(lambda f, k, nb, fn=fn: jnp.sum(fn(f, k, nb) ** 2), argnums=(0, 1)) for fn in fns]
+        (a, b, cc, d), _ = jit_times(fns, (fj, kj, nbr), args.repeats)
+        emit(f"{name:<22}{len(mask):7d}{c:5d}{per_vox:8.1f}{a:11.1f}{b:10.1f}{cc:11.1f}{d:10.1f}")
+    emit("")
+    emit("pair tile rows T (20000 voxels, cached table): pairs fwd / f+b ms; default = pair_tile_rows(N, C, C)")
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore")
+      res = voxelize(sweeps, PCR, VS, 20_000)
+    cj = jnp.asarray(np.concatenate([np.zeros((20_000, 1), np.int32), res.coords], 1))
+    mj = jnp.asarray(res.mask)
+    nbr = jax.jit(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1))(cj, mj)
+    tiles = (256, 512, 1024, 2048)
+    emit(f"{'C':>5}{'default':>9}" + "".join(f"{f'T={t}':>16}" for t in tiles))
+    for c in (16, 64, 128):
+      fj = jnp.asarray(rng.normal(size=(20_000, c)).astype(np.float32))
+      kj = jnp.asarray((rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32))
+      fns = []
+      for t in tiles:
+        fw = lambda f, k, nb, t=t: sparse.subm_conv3d(f, cj, mj, k, SHAPE, 1, neighbors=nb, impl="pairs", tile_rows=t)
+        fns += [fw, jax.grad(lambda f, k, nb, fw=fw: jnp.sum(fw(f, k, nb) ** 2), argnums=(0, 1))]
+      ms, _ = jit_times(fns, (fj, kj, nbr), args.repeats)
+      emit(f"{c:5d}{sparse.pair_tile_rows(20_000, c, c):9d}"
+           + "".join(f"{f'{ms[2 * i]:.0f} / {ms[2 * i + 1]:.0f}':>16}" for i in range(len(tiles))))
+    emit("")
   emit("LION window grouping (jit): window_sort_order + make_groups + gather + scatter, C=128, one direction")
   emit(f"{'N':>7}{'window (x,y,z)':>16}{'G':>6}{'groups':>8}{'ms':>9}{'peak MiB':>10}")
   res = voxelize(sweeps, PCR, VS, 200_000)
@@ -223,6 +302,7 @@ def main() -> None:
        "C=64, 20k voxels ~15 ms cached), scaled linearly in points, voxels and C^2; not re-measured here.")
   load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
   emit(f"load avg at end {load[0]:.1f} (timings on a shared machine scale with it)")
+  emit(f"total wall time {time.perf_counter() - t_start:.0f} s")
   with open(args.out, "w") as f:
     f.write("\n".join(rows) + "\n")
   print(f"wrote {args.out}")

@@ -70,6 +70,23 @@ def test_matches_naive_with_nonfinite_and_out_of_range():
   assert r.num_out_of_range == int(finite.sum() - inside.sum())
 
 
+@pytest.mark.parametrize("layout", ["float64", "fortran", "strided"])
+def test_input_layouts_match_naive(layout):
+  # The column-wise fast path must not depend on dtype or memory layout of the input.
+  rng = np.random.default_rng(2)
+  pts = rng.uniform(-2.5, 2.5, (300, 4)).astype(np.float32)
+  pts[:80, :3] = np.round(pts[:80, :3] * 2) / 2
+  pts[11, 1] = np.nan
+  pts[12, 3] = -np.inf
+  if layout == "float64":
+    pts = pts.astype(np.float64)
+  elif layout == "fortran":
+    pts = np.asfortranarray(pts)
+  else:
+    pts = np.repeat(pts, 2, axis=1)[:, ::2]
+  _check(pts, PCR, VS, 40)
+
+
 def test_half_open_range():
   pts = np.array([[-2.0, -2.0, -1.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0],
                   [1.99, 1.99, 0.99]], np.float32)

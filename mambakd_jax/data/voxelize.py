@@ -77,23 +77,27 @@ def _unique_first_order(key: np.ndarray, num_cells: int) -> Tuple[np.ndarray, np
   """Distinct keys in order of first appearance.
 
   Returns (uniq (U,) keys ordered by first occurrence, first (U,) index of that occurrence,
-  slot (S,) position of each key in `uniq`). Uses a dense lookup table over the grid when it is
-  small enough (O(S + cells)), else a sort.
+  slot (S,) intp position of each key in `uniq`). Uses a lookup table over the grid when it
+  is small enough: three passes over the S keys into the table (only the touched cells are
+  ever written or read), the rest in (S,) arrays; else a sort.
   """
   s = key.size
+  idx = np.arange(s, dtype=np.int32)
   if num_cells <= _DENSE_TABLE_MAX_CELLS:
-    table = np.full(num_cells, s, np.int32)
+    table = np.empty(num_cells, np.int32)
+    table[key] = s
     # Smallest point index per cell (ufunc.at applies every update, so order does not matter).
-    np.minimum.at(table, key, np.arange(s, dtype=np.int32))
-    first = np.flatnonzero(table[key] == np.arange(s, dtype=np.int32))  # sorted by point index
-    uniq = key[first]
-    table[uniq] = np.arange(uniq.size, dtype=np.int32)                  # reuse as key -> slot
-    return uniq, first, table[key].astype(np.int64)
+    np.minimum.at(table, key, idx)
+    head = table[key]                          # (S,) first index of each key's cell
+    is_first = head == idx
+    first = np.flatnonzero(is_first)           # sorted by point index = first-appearance order
+    rank = np.cumsum(is_first) - 1            # intp
+    return key[first], first, rank[head]
   u, first, inv = np.unique(key, return_index=True, return_inverse=True)
   order = np.argsort(first, kind="stable")
-  rank = np.empty_like(order)
+  rank = np.empty(order.size, np.intp)
   rank[order] = np.arange(order.size)
-  return u[order], first[order], rank[inv]
+  return u[order], first[order], rank[inv.reshape(-1)]
 
 
 def voxelize(points: np.ndarray, point_cloud_range: Sequence[float], voxel_size: Sequence[float],
@@ -121,7 +125,7 @@ def voxelize(points: np.ndarray, point_cloud_range: Sequence[float], voxel_size:
     raise ValueError(f"max_voxels must be a positive int, got {max_voxels!r}")
   max_voxels = int(max_voxels)
   gx, gy, gz = grid_size(point_cloud_range, voxel_size)
-  pts = np.ascontiguousarray(points, dtype=np.float32)
+  pts = np.asarray(points, dtype=np.float32)
   num_p, num_f = pts.shape
 
   coords = np.zeros((max_voxels, 3), np.int32)
@@ -132,47 +136,54 @@ def voxelize(points: np.ndarray, point_cloud_range: Sequence[float], voxel_size:
   if num_p == 0:
     return VoxelizationResult(coords, mask, num_points, point_voxel, mean, 0, 0, 0)
 
-  # A float64 row sum is finite exactly when every float32 entry is (no overflow possible).
-  finite = np.isfinite(pts.sum(axis=1, dtype=np.float64))
-  num_nonfinite = int(num_p - np.count_nonzero(finite))
+  # Column by column: 1-D passes over a (P, F) array are several times faster than axis-1
+  # reductions with a small F.
+  finite = np.isfinite(pts[:, 0])
+  for f in range(1, num_f):
+    finite &= np.isfinite(pts[:, f])
+  num_finite = int(np.count_nonzero(finite))
   pcr_min = np.asarray(point_cloud_range[:3], np.float32)
   vs = np.asarray(voxel_size, np.float32)
-  inside = finite
+  inside = finite  # updated in place; `finite` is not needed after the count
   axes = []
   with np.errstate(invalid="ignore", over="ignore"):
     for a, g in enumerate((gx, gy, gz)):
       i_f = np.floor((pts[:, a] - pcr_min[a]) / vs[a])  # float32, as spconv
-      inside = inside & (i_f >= 0) & (i_f < g)
+      inside &= (i_f >= 0) & (i_f < g)                  # NaN / inf compare False
       axes.append(i_f)
-  num_out = int(np.count_nonzero(finite) - np.count_nonzero(inside))
+  num_out = num_finite - int(np.count_nonzero(inside))
+  num_nonfinite = num_p - num_finite
   sel = np.flatnonzero(inside)
   if sel.size == 0:
     return VoxelizationResult(coords, mask, num_points, point_voxel, mean, num_nonfinite, 0, num_out)
 
-  ix, iy, iz = (v[sel].astype(np.float64) for v in axes)
-  key = ((iz * gy + iy) * gx + ix).astype(np.int64)  # exact: keys < 2**53
+  ix, iy, iz = (v[sel].astype(np.int64) for v in axes)  # exact: in [0, grid) < 2**24
+  key = (iz * gy + iy) * gx + ix
   uniq, first, slot = _unique_first_order(key, gx * gy * gz)
   n_vox = min(int(uniq.size), max_voxels)
-  keep = slot < max_voxels
-  num_cap = int(sel.size - np.count_nonzero(keep))
-  if num_cap:
+  num_cap = 0
+  if uniq.size > max_voxels:
+    keep = slot < max_voxels
+    num_cap = int(sel.size - np.count_nonzero(keep))
     warnings.warn(f"voxelize: {uniq.size} voxels exceed max_voxels={max_voxels}; dropped "
                   f"{uniq.size - max_voxels} voxels ({num_cap} points), keeping voxels in order of "
                   "first point", RuntimeWarning, stacklevel=2)
-  kept_pts = sel[keep]
-  kept_slot = slot[keep]
-  point_voxel[kept_pts] = kept_slot.astype(np.int32)
+    sel, slot = sel[keep], slot[keep]
+  point_voxel[sel] = slot
 
   vkey = uniq[:n_vox]
   coords[:n_vox, 0] = vkey // (gy * gx)
   coords[:n_vox, 1] = (vkey // gx) % gy
   coords[:n_vox, 2] = vkey % gx
   mask[:n_vox] = True
-  cnt = np.bincount(kept_slot, minlength=n_vox)[:n_vox]
+  # Per-point bin over all P points (dropped points -> spare bin n_vox), so the feature columns
+  # feed bincount without a gather; NaN / inf of dropped points only reach the spare bin.
+  bins = np.full(num_p, n_vox, np.intp)
+  bins[sel] = slot
+  cnt = np.bincount(bins, minlength=n_vox + 1)[:n_vox]
   num_points[:n_vox] = cnt
-  kp = pts[kept_pts].astype(np.float64)
-  for f in range(num_f):
-    mean[:n_vox, f] = np.bincount(kept_slot, weights=kp[:, f], minlength=n_vox)[:n_vox] / cnt
+  for f in range(num_f):  # float64 sums, one 1-D column at a time
+    mean[:n_vox, f] = np.bincount(bins, weights=pts[:, f], minlength=n_vox + 1)[:n_vox] / cnt
   return VoxelizationResult(coords, mask, num_points, point_voxel, mean, num_nonfinite, num_cap, num_out)
 
 

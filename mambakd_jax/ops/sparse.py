@@ -175,11 +175,12 @@ class PairTiles(NamedTuple):
   centre: jax.Array
 
 
-def pair_tile_rows(cin: int, cout: int) -> int:
-  """Rows T per pair tile: 2**15 / max(Cin, Cout) (~128 KiB float32 tiles), clipped to
-  [128, 1024]; the best of 128..1024 measured on CPU (docs/bench_sparse.txt)."""
-  t = max(1, (1 << 15) // max(int(cin), int(cout), 1))
-  return int(min(1024, max(128, 1 << (t.bit_length() - 1))))
+def pair_tile_rows(n: int, cin: int, cout: int) -> int:
+  """Rows T per pair tile: 2**16 / max(Cin, Cout) (best of 128..2048 measured on CPU for
+  C = 16..128, docs/bench_sparse.txt), at most N / 4 (bounds the padding of small sets), a
+  power of two in [128, 2048]."""
+  t = min(max(1, (1 << 16) // max(int(cin), int(cout), 1)), max(1, int(n) // 4))
+  return int(min(2048, max(128, 1 << (t.bit_length() - 1))))
 
 
 def pair_tiles(neighbors: jax.Array, tile_rows: int) -> PairTiles:
@@ -189,15 +190,19 @@ def pair_tiles(neighbors: jax.Array, tile_rows: int) -> PairTiles:
   """
   n, kk = neighbors.shape
   t_ = int(tile_rows)
+  if t_ < 1:
+    raise ValueError(f"tile_rows must be >= 1, got {tile_rows}")
+  max_tiles = -(-n * kk // t_) + kk
+  if max_tiles * t_ >= _INT32_MAX:
+    raise ValueError(f"N * K = {n * kk} pairs overflow int32 pair ids; use impl='gather'")
   c = kk // 2
   nb = jnp.asarray(neighbors, jnp.int32)
   rows = jnp.arange(n, dtype=jnp.int32)
   centre = nb[:, c] == rows
-  valid = (nb >= 0).at[:, c].set((nb[:, c] >= 0) & ~centre)
+  valid = ((nb >= 0) & (nb < n)).at[:, c].set((nb[:, c] >= 0) & (nb[:, c] < n) & ~centre)
   tiles = (jnp.sum(valid, axis=0, dtype=jnp.int32) + t_ - 1) // t_   # (K,) tiles per offset
   first_tile = jnp.cumsum(tiles) - tiles
   rank = jnp.cumsum(valid, axis=0, dtype=jnp.int32) - 1               # position inside offset
-  max_tiles = -(-n * kk // t_) + kk
   slot = jnp.where(valid, first_tile[None, :] * t_ + rank, max_tiles * t_)
   flat = rows[:, None] * kk + jnp.arange(kk, dtype=jnp.int32)[None, :]
   pairs = jnp.full((max_tiles * t_,), n * kk, jnp.int32).at[slot.reshape(-1)].set(
@@ -205,10 +210,24 @@ def pair_tiles(neighbors: jax.Array, tile_rows: int) -> PairTiles:
   return PairTiles(pairs, jnp.sum(tiles).astype(jnp.int32), centre)
 
 
+_ROW_GATHER = jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(0,),
+                                             start_index_map=(0,))
+
+
+def _rows(src: jax.Array, idx: jax.Array) -> jax.Array:
+  """src[idx] for (M, C) src and in-range (T,) idx (no negative-index wrap, no clamping)."""
+  return jax.lax.gather(src, idx[:, None], _ROW_GATHER, (1, src.shape[1]),
+                        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
 def _tile(pairs: jax.Array, nbr_ext: jax.Array, t: jax.Array, t_: int, kk: int):
   """(offset, input rows, output rows) of tile t; padding slots map to row N (zero / dummy)."""
   p = jax.lax.dynamic_slice_in_dim(pairs, t * t_, t_)
-  return p[0] % kk, nbr_ext[p], p // kk
+  rin = _rows(nbr_ext[:, None], p)[:, 0]
+  # Materialise the (T,) row ids: fused into the (T, C) row gather they would be recomputed per
+  # element (measured ~20% slower at C=64).
+  rin, rout = jax.lax.optimization_barrier((rin, p // kk))
+  return p[0] % kk, rin, rout
 
 
 def _pair_conv_impl(t_, feat, w, pairs, nbr_ext, num_tiles, centre):
@@ -220,7 +239,7 @@ def _pair_conv_impl(t_, feat, w, pairs, nbr_ext, num_tiles, centre):
 
   def body(t, acc):
     o, rin, rout = _tile(pairs, nbr_ext, t, t_, kk)
-    y = jnp.dot(fpad[rin], w[o], preferred_element_type=jnp.float32)
+    y = jnp.dot(_rows(fpad, rin), w[o], preferred_element_type=jnp.float32)
     return acc.at[rout].add(y, indices_are_sorted=True)
 
   return jax.lax.fori_loop(0, num_tiles, body, out)[:n]
@@ -255,17 +274,19 @@ def _pair_conv_bwd(t_, res, g):
   g = g.astype(jnp.float32)
   fpad = jnp.concatenate([feat, jnp.zeros((1, cin), feat.dtype)], axis=0).astype(jnp.float32)
   gpad = jnp.concatenate([g, jnp.zeros((1, cout), jnp.float32)], axis=0)
-  wf = w.astype(jnp.float32)
+  wt = jnp.swapaxes(w.astype(jnp.float32), 1, 2)                      # (K, Cout, Cin)
   gc = jnp.where(centre[:, None], g, 0)
-  dfeat = jnp.concatenate([jnp.dot(gc, wf[c].T), jnp.zeros((1, cin), jnp.float32)], axis=0)
+  dfeat = jnp.concatenate([jnp.dot(gc, wt[c]), jnp.zeros((1, cin), jnp.float32)], axis=0)
   dw = jnp.zeros((kk, cin, cout), jnp.float32).at[c].set(jnp.dot(fpad[:n].T, gc))
 
   def body(t, acc):
     dfeat, dw = acc
     o, rin, rout = _tile(pairs, nbr_ext, t, t_, kk)
-    x, gy = fpad[rin], gpad[rout]
-    dfeat = dfeat.at[rin].add(jnp.dot(gy, wf[o].T))
-    dw = jax.lax.dynamic_update_index_in_dim(dw, dw[o] + jnp.dot(x.T, gy), o, 0)
+    x, gy = _rows(fpad, rin), _rows(gpad, rout)
+    dfeat = dfeat.at[rin].add(jnp.dot(gy, wt[o]))
+    # x.T materialised first: XLA:CPU's dot with a transposed (T, Cin) operand is ~2x slower.
+    xt = jax.lax.optimization_barrier(x.T)
+    dw = jax.lax.dynamic_update_index_in_dim(dw, dw[o] + jnp.dot(xt, gy), o, 0)
     return dfeat, dw
 
   dfeat, dw = jax.lax.fori_loop(0, num_tiles, body, (dfeat, dw))
@@ -300,7 +321,7 @@ def _gather_conv(feat, neighbors, w, row_chunk):
 
 
 # Smallest N for which "auto" takes the pair-tile path on CPU (measured, docs/bench_sparse.txt).
-PAIR_MIN_ROWS = 1024
+PAIR_MIN_ROWS = 512
 
 
 def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel: jax.Array,
@@ -337,7 +358,7 @@ def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel:
     row_chunk: "gather" only: rows per gather-GEMM tile (None: ~4 MiB tiles on CPU, one tile
       elsewhere).
     impl: "auto", "pairs" or "gather".
-    tile_rows: "pairs" only: rows T per pair tile (None: `pair_tile_rows(Cin, Cout)`).
+    tile_rows: "pairs" only: rows T per pair tile (None: `pair_tile_rows(N, Cin, Cout)`).
   Returns:
     (N, Cout); padded rows are zero.
   """
@@ -359,15 +380,13 @@ def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel:
   if impl == "auto":
     impl = "pairs" if jax.default_backend() == "cpu" and n >= PAIR_MIN_ROWS else "gather"
   feat = jnp.where(mask[:, None], features, 0)
-  w = kernel.reshape(k ** 3, cin, cout).astype(feat.dtype)
+  w = jnp.asarray(kernel).reshape(k ** 3, cin, cout).astype(feat.dtype)
   neighbors = jnp.asarray(neighbors, jnp.int32)
   if impl == "pairs":
-    t_ = int(tile_rows) if tile_rows is not None else pair_tile_rows(cin, cout)
-    if t_ < 1:
-      raise ValueError(f"tile_rows must be >= 1, got {tile_rows}")
+    t_ = int(tile_rows) if tile_rows is not None else pair_tile_rows(n, cin, cout)
     pt = pair_tiles(neighbors, t_)
-    nbr_ext = jnp.concatenate([jnp.where(neighbors >= 0, neighbors, n).reshape(-1),
-                               jnp.full((1,), n, jnp.int32)])
+    ok = (neighbors >= 0) & (neighbors < n)
+    nbr_ext = jnp.concatenate([jnp.where(ok, neighbors, n).reshape(-1), jnp.full((1,), n, jnp.int32)])
     out = _pair_conv(t_, feat, w, pt.pairs, nbr_ext, pt.num_tiles, pt.centre)
   else:
     out = _gather_conv(feat, neighbors, w, row_chunk)
