@@ -252,14 +252,16 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.max_nonfinite_in_row = 5
   t.mesh_axes = ("data",)
   if scale in ("demo", "tiny"):
-    # Demo: a short schedule so that the default `run` stays a demonstration on a laptop CPU (measured on
-    # 2 shared cores: ~6 min XLA compile per train step, ~20 s per demo teacher step, ~5 s per val
-    # sample). Raise --config.train.steps, or set it to -1 to train `epochs` full epochs, for accuracy.
+    # Demo: a short schedule so that the default `run` is a ~15-minute demonstration of the whole
+    # pipeline on a laptop CPU (measured 2026-12-14 on 2 cores shared with another training job: teacher
+    # train-step compile ~2.7 min, ~25 s per teacher step, ~4 s per val sample; 12 steps per model took
+    # 21 min end to end). It is a smoke run, not a training: raise --config.train.steps, or set it to -1
+    # to train `epochs` full epochs, for accuracy (docs/results.md has trained numbers).
     t.batch_size = 2
     t.epochs = 6
-    t.steps = 12
+    t.steps = 8
     t.lr = 0.003
-    t.ckpt_every_steps = 6
+    t.ckpt_every_steps = 4
     t.log_every_steps = 5
     t.eval_every_epochs = 2
   if scale == "tiny":
@@ -331,6 +333,9 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.eval.livox_min_precision = 0.1
   c.eval.latency_runs = 20
   c.eval.latency_warmup = 3
+  if scale in ("demo", "tiny"):
+    c.eval.latency_runs = 5         # CPU demo: a median of 5 batch-1 runs is enough to compare models
+    c.eval.latency_warmup = 1
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
   c.model.pruning.width_3db = width_3db
