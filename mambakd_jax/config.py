@@ -252,11 +252,10 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.max_nonfinite_in_row = 5
   t.mesh_axes = ("data",)
   if scale in ("demo", "tiny"):
-    # Demo: a short schedule so that the default `run` is a ~15-minute demonstration of the whole
-    # pipeline on a laptop CPU (measured 2026-12-14 on 2 cores shared with another training job: teacher
-    # train-step compile ~2.7 min, ~25 s per teacher step, ~4 s per val sample; 12 steps per model took
-    # 21 min end to end). It is a smoke run, not a training: raise --config.train.steps, or set it to -1
-    # to train `epochs` full epochs, for accuracy (docs/results.md has trained numbers).
+    # Demo: a short schedule so that the default `run` is a demonstration of the whole pipeline on a
+    # laptop CPU (measured 2026-12-14 on an idle 2-core machine: 12.1 min end to end with an empty XLA
+    # cache). It is a smoke run, not a training: raise --config.train.steps, or set it to -1 to train
+    # `epochs` full epochs, for accuracy (docs/results.md has trained numbers).
     t.batch_size = 2
     t.epochs = 6
     t.steps = 8
