@@ -225,25 +225,22 @@ def configure(name: str, args) -> Any:
 
 
 def apply_override(cfg, item: str) -> None:
-  """Applies one "dotted.key=value" override to a ConfigDict (ValueError on unknown keys)."""
+  """Applies one "dotted.key=value" override to a ConfigDict (ValueError on unknown keys; ConfigDict's
+  own type rules apply, e.g. an int for a float field becomes a float)."""
   import ast
   if "=" not in item:
     raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
-  key, raw = item.split("=", 1)
+  key, raw = (t.strip() for t in item.split("=", 1))
   try:
     value = ast.literal_eval(raw)
   except (ValueError, SyntaxError):
     value = raw
   node = cfg
-  parts = key.strip().split(".")
-  for k in parts[:-1]:
-    if k not in node:
+  for k in key.split("."):
+    if not hasattr(node, "keys") or k not in node:
       raise ValueError(f"--set {item!r}: unknown config key {key!r}")
     node = node[k]
-  if parts[-1] not in node:
-    raise ValueError(f"--set {item!r}: unknown config key {key!r}")
-  node[parts[-1]] = type(node[parts[-1]])(value) if isinstance(node[parts[-1]], (int, float)) and \
-      not isinstance(node[parts[-1]], bool) and isinstance(value, (int, float)) else value
+  cfg.update_from_flattened_dict({key: value})
 
 
 def cached(run_dir: str, fn) -> Dict[str, Any]:
