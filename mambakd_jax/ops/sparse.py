@@ -396,6 +396,16 @@ def subm_conv3d(features: jax.Array, coords: jax.Array, mask: jax.Array, kernel:
   return jnp.where(mask[:, None], out, 0)
 
 
+def kernel_from_spconv(weight) -> np.ndarray:
+  """spconv 2.x `SubMConv3d` / `SparseConv3d` weight (Cout, kz, ky, kx, Cin) -> our kernel
+  (kz, ky, kx, Cin, Cout), e.g. to load a LION / OpenPCDet checkpoint. Both are
+  cross-correlations over (z, y, x) (checked against spconv in tests/test_spconv_agreement.py)."""
+  w = np.asarray(weight)
+  if w.ndim != 5:
+    raise ValueError(f"spconv weight must be (Cout, kz, ky, kx, Cin), got shape {w.shape}")
+  return np.ascontiguousarray(np.transpose(w, (1, 2, 3, 4, 0)))
+
+
 def scatter_dense(features: jax.Array, coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[int],
                   batch_size: int) -> jax.Array:
   """Dense grid (B, Z, Y, X, C) with each valid voxel's features at its site (duplicates add)."""
