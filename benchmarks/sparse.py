@@ -128,6 +128,65 @@ def jit_times(fns, args, repeats: int) -> Tuple[List[float], List[float]]:
   return [b * 1e3 for b in best], [m for _, m in comp]
 
 
+def load_spconv():
+  """(torch, spconv.pytorch, PointToVoxel) when spconv is installed (optional peer), else None."""
+  try:
+    import torch
+    import spconv.pytorch as spconv_torch
+    from spconv.pytorch.utils import PointToVoxel
+  except ImportError:
+    return None
+  return torch, spconv_torch, PointToVoxel
+
+
+def spconv_voxelize_ms(peer, points: np.ndarray, repeats: int, threads: int) -> float:
+  """Best wall ms of spconv's `PointToVoxel.generate_voxel_with_id` (10 points per voxel kept)."""
+  torch, _, point_to_voxel = peer
+  torch.set_num_threads(threads)
+  gen = point_to_voxel(vsize_xyz=VS, coors_range_xyz=PCR, num_point_features=points.shape[1],
+                       max_num_voxels=200_000, max_num_points_per_voxel=10)
+  pc = torch.from_numpy(points)
+  ms, _ = host_time(lambda: gen.generate_voxel_with_id(pc), repeats)
+  return ms
+
+
+def spconv_conv_ms(peer, feats: np.ndarray, coords: np.ndarray, repeats: int, threads: int):
+  """spconv `SubMConv3d` (Cin = Cout = C, no bias) best wall ms: (forward with the rulebook built,
+  forward with it cached, forward + backward cached; NaN when spconv cannot run its backward: the
+  2.3.8 CPU build asks for a CUDA stream in `indice_conv_backward`)."""
+  torch, spc, _ = peer
+  torch.set_num_threads(threads)
+  c = feats.shape[1]
+  conv = spc.SubMConv3d(c, c, 3, bias=False, indice_key="bench")
+  f = torch.from_numpy(feats)
+  ci = torch.from_numpy(np.ascontiguousarray(coords))
+
+  def fresh():
+    with torch.no_grad():
+      return conv(spc.SparseConvTensor(f, ci, list(SHAPE), 1))
+
+  x = spc.SparseConvTensor(f, ci, list(SHAPE), 1)
+  with torch.no_grad():
+    conv(x)                                   # builds the rulebook into x.indice_dict
+
+  def cached():
+    with torch.no_grad():
+      return conv(x)
+
+  fg = f.clone().requires_grad_(True)
+  xg = spc.SparseConvTensor(fg, ci, list(SHAPE), 1)
+  xg.indice_dict = x.indice_dict
+
+  def fwd_bwd():
+    conv.zero_grad(set_to_none=True)
+    fg.grad = None
+    (conv(xg).features ** 2).sum().backward()
+
+  times = [host_time(fn, repeats)[0] for fn in (fresh, cached)]
+  times.append(host_time(fwd_bwd, repeats)[0] if torch.cuda.is_available() else float("nan"))
+  return tuple(times)
+
+
 def naive_conv(feats: np.ndarray, coords: np.ndarray, kernel: np.ndarray) -> np.ndarray:
   """spconv-style rulebook in numpy: dense lookup table, then per offset gather-GEMM-scatter."""
   lut = np.full(SHAPE, -1, np.int64)
@@ -165,6 +224,14 @@ def main() -> None:
        f"load avg at start {load[0]:.1f}")
   frame = load_frame()
   sweeps = ten_sweeps(frame)
+  peer = load_spconv()
+  if peer is not None:
+    import spconv
+    emit(f"peer: spconv {spconv.__version__} (torch {peer[0].__version__}) measured in this run; spconv 1 thread "
+         "(its CPU conv gives wrong rows with more threads, upstream #679), ours on all cores")
+  else:
+    emit("peer: spconv not installed; spconv columns are the issue's quoted figures scaled by work "
+         "(pip install torch==2.13.0 spconv==2.3.8 to measure them)")
 
   emit("")
   emit("voxelize (host numpy), range [-54,-54,-5,54,54,3], voxel [0.3,0.3,0.25], max_voxels 200000")
@@ -181,7 +248,10 @@ def main() -> None:
       naive_s, ratio_s = f"{naive_ms:11.0f}", f"{naive_ms / ms:11.1f}"
     else:
       naive_s, ratio_s = f"{'-':>11}", f"{'-':>11}"
-    spc = 12.0 * len(pts) / 300_000  # the issue's spconv figure, scaled linearly in points
+    if peer is not None:
+      spc = spconv_voxelize_ms(peer, pts, args.repeats, threads=1)
+    else:
+      spc = 12.0 * len(pts) / 300_000  # the issue's spconv figure, scaled linearly in points
     emit(f"{name:<26}{len(pts):9d}{int(res.mask.sum()):9d}{ms:10.1f}{mib:10.1f}{naive_s}{ratio_s}"
          f"{spc:11.1f}{ms / spc:12.2f}")
 
@@ -197,7 +267,8 @@ def main() -> None:
   emit("  with the table built inside (auto path); speedup = gather / pairs")
   emit(f"{'N':>7}{'C':>5}{'nbr/vox':>8}{'table':>7}{'+table':>8}{'gather fwd':>11}{'pairs fwd':>10}"
        f"{'speedup':>8}{'gather f+b':>11}{'pairs f+b':>10}{'speedup':>8}{'MiB g/p':>10}{'naive np':>9}"
-       f"{'spconv':>7}{'pairs/spconv':>13}{'max|err| g/p':>18}")
+       f"{'spconv':>7}{'pairs/spconv':>13}{'max|err| g/p':>18}{'spc +rule':>10}{'spc 2thr':>9}{'p/spc2':>9}"
+       f"{'spc f+b':>8}")
   rng = np.random.default_rng(0)
   for n in (20_000, 30_000):
     with warnings.catch_warnings():  # capacity N is meant to cut the voxel set here
@@ -228,10 +299,16 @@ def main() -> None:
       ref = naive_conv(feats, coords[mask], kernel)
       naive_ms = (time.perf_counter() - t) * 1e3
       errs = [float(np.max(np.abs(np.asarray(conv(i)(fj, kj, nbr))[mask] - ref))) for i in ("gather", "pairs")]
-      spc = 15.0 * (n / 20_000) * (c / 64) ** 2  # cached spconv, scaled by work
+      if peer is not None:
+        spc_rule, spc, spc_fb = spconv_conv_ms(peer, feats[mask], coords[mask], args.repeats, threads=1)
+        spc2 = spconv_conv_ms(peer, feats[mask], coords[mask], args.repeats, threads=2)[1]
+        extra = f"{spc_rule:10.1f}{spc2:9.1f}{p_f / spc2:9.2f}{spc_fb:8.1f}"
+      else:
+        spc = 15.0 * (n / 20_000) * (c / 64) ** 2  # cached spconv, scaled by work
+        extra = ""
       emit(f"{n:7d}{c:5d}{per_vox:8.1f}{tab_ms:7.1f}{full_ms:8.1f}{g_f:11.1f}{p_f:10.1f}{g_f / p_f:8.2f}"
            f"{g_b:11.1f}{p_b:10.1f}{g_b / p_b:8.2f}{f'{mibs[0]:.0f}/{mibs[1]:.0f}':>10}{naive_ms:9.0f}"
-           f"{spc:7.1f}{p_f / spc:13.2f}{f'{errs[0]:.1e}/{errs[1]:.1e}':>18}")
+           f"{spc:7.1f}{p_f / spc:13.2f}{f'{errs[0]:.1e}/{errs[1]:.1e}':>18}{extra}")
   emit("")
   if not args.quick:
     emit("subm_conv3d rule checks (cached table, fwd / f+b ms, gather vs pairs at the default tile rows)")
@@ -298,8 +375,14 @@ def main() -> None:
     ng = window.default_num_groups(len(res.mask), g, 1)
     emit(f"{n:7d}{str(win):>16}{g:6d}{ng:8d}{ms:9.1f}{mib:10.0f}")
   emit("")
-  emit("spconv columns: the issue's spconv 2.3.8 CPU figures (PointToVoxel 12 ms / 300k points; SubMConv3d "
-       "C=64, 20k voxels ~15 ms cached), scaled linearly in points, voxels and C^2; not re-measured here.")
+  if peer is None:
+    emit("spconv columns: the issue's spconv 2.3.8 CPU figures (PointToVoxel 12 ms / 300k points; SubMConv3d "
+         "C=64, 20k voxels ~15 ms cached), scaled linearly in points, voxels and C^2; not re-measured here.")
+  else:
+    emit("spconv columns: measured above in this process (1 thread; voxelize keeps 10 points per voxel; "
+         "spconv = forward with the rulebook cached, spc +rule = built each call, spc 2thr = cached\n"
+         "with 2 threads (fast but its rows can be wrong, #679), spc f+b = forward + backward: nan, spconv's CPU build\n"
+         "has no backward (indice_conv_backward asks for a CUDA stream).")
   load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
   emit(f"load avg at end {load[0]:.1f} (timings on a shared machine scale with it)")
   emit(f"total wall time {time.perf_counter() - t_start:.0f} s")

@@ -176,10 +176,10 @@ class PairTiles(NamedTuple):
 
 
 def pair_tile_rows(n: int, cin: int, cout: int) -> int:
-  """Rows T per pair tile: 2**16 / max(Cin, Cout) (best of 128..2048 measured on CPU for
-  C = 16..128, docs/bench_sparse.txt), at most N / 4 (bounds the padding of small sets), a
-  power of two in [128, 2048]."""
-  t = min(max(1, (1 << 16) // max(int(cin), int(cout), 1)), max(1, int(n) // 4))
+  """Rows T per pair tile: 2**18 / max(Cin, Cout) (2048 for C <= 128: the best or within 10 % of
+  the best of 256..2048 for C = 16, 64, 128 on the idle CPU, docs/bench_sparse.txt), at most
+  N / 4 (bounds the padding of small sets), a power of two in [128, 2048]."""
+  t = min(max(1, (1 << 18) // max(int(cin), int(cout), 1)), max(1, int(n) // 4))
   return int(min(2048, max(128, 1 << (t.bit_length() - 1))))
 
 
