@@ -78,7 +78,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.voxel_size = [0.4, 0.4, 0.25]       # grid 128 x 128 x 16
     d.max_sweeps = 3
     d.max_points = 40_000
-    d.max_voxels = 12_000
+    d.max_voxels = 9_216          # measured: <= 8,225 voxels per augmented demo sample (2 epochs x 90)
     d.max_boxes = 48
     d.augment.fade_epochs = 1
     d.augment.sample_groups = {k: 1 for k in d.augment.sample_groups}
