@@ -184,30 +184,31 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
   a_t = _a_state_major(A)
   step = _fused_step(a_t)
 
-  def prev_states(h, inputs):  # recompute: emit the state *before* each step
-    h_new, _ = step(h, inputs)
-    return h_new, h
+  def prev_states(h, inputs):  # recompute: emit the state *before* each step, and dC_t = dy_t . h_t
+    u_t, dt_t, b_t, c_t, dy_t = inputs
+    h_new, _ = step(h, (u_t, dt_t, b_t, c_t))
+    return h_new, (h, jnp.einsum("bnd,bd->bn", h_new, dy_t))
 
   def adjoint_step(carry, inputs):
     g, da_acc = carry
     u_t, dt_t, b_t, c_t, dy_t, h_prev = inputs
     decay = jnp.exp(dt_t[:, None, :] * a_t)
-    h_t = decay * h_prev + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
     g = g + c_t[:, :, None] * dy_t[:, None, :]
-    dc_t = jnp.sum(h_t * dy_t[:, None, :], axis=2)
+    # Reductions against a vector as contractions (dot_general): faster on XLA:CPU than sum(x * y).
     q = g * h_prev * decay
-    gb = jnp.sum(g * b_t[:, :, None], axis=1)
+    gb = jnp.einsum("bnd,bn->bd", g, b_t)
     ddt_t = jnp.sum(q * a_t, axis=1) + u_t * gb
     du_t = dt_t * gb
-    db_t = jnp.sum(g * (dt_t * u_t)[:, None, :], axis=2)
+    db_t = jnp.einsum("bnd,bd->bn", g, dt_t * u_t)
     da_acc = da_acc + q * dt_t[:, None, :]  # summed over batch once, after the scan
-    return (decay * g, da_acc), (du_t, ddt_t, db_t, dc_t)
+    return (decay * g, da_acc), (du_t, ddt_t, db_t)
 
   def chunk_bwd(carry, inputs):
     u_c, dt_c, b_c, c_c, dy_c, h0 = inputs
-    _, hp = jax.lax.scan(prev_states, h0, (u_c, dt_c, b_c, c_c), reverse=reverse)
-    return jax.lax.scan(adjoint_step, carry, (u_c, dt_c, b_c, c_c, dy_c, hp),
-                        reverse=not reverse)
+    _, (hp, dc) = jax.lax.scan(prev_states, h0, (u_c, dt_c, b_c, c_c, dy_c), reverse=reverse)
+    carry, (du, ddt, db) = jax.lax.scan(adjoint_step, carry, (u_c, dt_c, b_c, c_c, dy_c, hp),
+                                        reverse=not reverse)
+    return carry, (du, ddt, db, dc)
 
   xs = tuple(_to_chunks(_pad_time(x, chunk), chunk) for x in (u, dt, B, C, dy))
   carry0 = (jnp.zeros((b, n, d), u.dtype), jnp.zeros((b, n, d), u.dtype))
