@@ -24,9 +24,9 @@ Methods:
                 steps, the state carried across chunks by an outer `lax.scan`; each chunk is
                 rematerialised under autodiff, so memory stays O(batch*chunk*d_inner*d_state).
                 The right form for GPU/TPU.
-  "fused"       CPU variant: the whole op (dt bias/softplus/mask, discretisation, state update,
-                readout, D skip, silu(z) gate) in one `fori_loop` over L that slices the
-                channel-last arrays in place (no transposes, no extra passes over B*L*D), the
+  "fused"       CPU variant: dt (bias/softplus/mask) in one pass, then discretisation, state
+                update, readout, D skip and silu(z) gate in one `fori_loop` over L that slices
+                the channel-last arrays in place (no transposes, no pass over B*L*D*N), the
                 state laid out (batch, d_state, d_inner) so the minor axis is the wide,
                 contiguous one, and the readout C_t.h_t a batched dot. Its reverse-mode
                 gradient is a custom VJP (hand-written adjoint recurrence) that stores one
@@ -236,13 +236,17 @@ def _epilogue(y, u, D, z, keep):
 
 
 def _fused_full_primal(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse):
-  """The whole op in one fori_loop over L on the channel-last arrays (no transposes, no
-  separate passes): per step the dt preparation, state update, readout and epilogue."""
+  """The whole op in one fori_loop over L on the channel-last arrays (no transposes): dt prepared
+  in one pass, then per step the state update, readout and epilogue."""
   b, length, d = u.shape
   a_t = _a_state_major(A)
 
   def at(x, t):
     return None if x is None else jax.lax.dynamic_index_in_dim(x, t, 1, keepdims=False)
+
+  # dt in one pass over (b, L, d): inside the loop XLA fuses the softplus into the (b, n, d) decay
+  # and evaluates it d_state times per element.
+  dt = _prep_dt(delta, delta_bias, keep, softplus)
 
   def body(i, carry):
     h, y = carry
@@ -250,9 +254,7 @@ def _fused_full_primal(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reve
     u_t, b_t, c_t = at(u, t), at(B, t), at(C, t)
     k_t = at(keep, t)  # (b,) or None
     k_t = None if k_t is None else k_t[:, None]
-    dt_t = _prep_dt(at(delta, t), delta_bias, None, softplus)
-    if k_t is not None:
-      dt_t = dt_t * k_t
+    dt_t = at(dt, t)
     h = jnp.exp(dt_t[:, None, :] * a_t) * h + (dt_t * u_t)[:, None, :] * b_t[:, :, None]
     y_t = _epilogue(jnp.einsum("bnd,bn->bd", h, c_t), u_t, D, at(z, t), None)
     if k_t is not None:
