@@ -253,3 +253,44 @@ def test_value_errors(params):
     jax.eval_shape(block.apply, params, x, jnp.ones((2, 5), bool))
   with pytest.raises(ValueError, match="mask must be bool"):
     jax.eval_shape(block.apply, params, x, jnp.ones((2, 6), jnp.int32))
+
+
+@pytest.mark.parametrize("anti_causal", [False, True])
+@pytest.mark.parametrize("length", [1, 3, 9])
+def test_depthwise_conv1d_gradients_match_naive_loop(anti_causal, length):
+  """Values and the custom VJP (x, kernel, bias) against a naive numpy loop and its own
+  hand-derived transpose, incl. sequences shorter than the kernel."""
+  rng = np.random.default_rng(length)
+  x = rng.standard_normal((2, length, 3))
+  kernel = rng.standard_normal((4, 3))
+  bias = rng.standard_normal(3)
+  w = rng.standard_normal((2, length, 3))      # loss = sum(w * conv(x))
+
+  def naive(x, kernel, bias):
+    out = np.zeros_like(x) + bias
+    k_size = kernel.shape[0]
+    for g in range(x.shape[0]):
+      for t in range(length):
+        for k in range(k_size):
+          src = t - (k_size - 1) + k if not anti_causal else t + (k_size - 1) - k
+          if 0 <= src < length:
+            out[g, t] += kernel[k] * x[g, src]
+    return out
+
+  # d loss / d x[g, src] = sum over (t, k) reading src of w[g, t] * kernel[k]; d kernel, d bias likewise.
+  dx, dk = np.zeros_like(x), np.zeros_like(kernel)
+  for g in range(2):
+    for t in range(length):
+      for k in range(4):
+        src = t - 3 + k if not anti_causal else t + 3 - k
+        if 0 <= src < length:
+          dx[g, src] += w[g, t] * kernel[k]
+          dk[k] += w[g, t] * x[g, src]
+  db = w.sum(axis=(0, 1))
+  f = lambda x_, k_, b_: jnp.sum(jnp.asarray(w, jnp.float32) * mamba_lib.depthwise_conv1d(x_, k_, b_, anti_causal))
+  args = [jnp.asarray(v, jnp.float32) for v in (x, kernel, bias)]
+  np.testing.assert_allclose(np.asarray(mamba_lib.depthwise_conv1d(*args, anti_causal)), naive(x, kernel, bias),
+                             rtol=1e-5, atol=1e-5)
+  got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
+  for a, b in zip(got, (dx, dk, db)):
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5)
