@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mambakd_jax.bench.complexity import jittered_sweeps
 from mambakd_jax.data.voxelize import voxelize, voxelize_jax
 from mambakd_jax.ops import sparse, window
 
@@ -58,15 +59,7 @@ def load_frame() -> np.ndarray:
 
 def ten_sweeps(frame: np.ndarray, seed: int = 0) -> np.ndarray:
   """The frame + 9 copies with 0.3 m Gaussian xyz jitter and a time-lag column (0.05 s apart)."""
-  rng = np.random.default_rng(seed)
-  out = []
-  for s in range(10):
-    p = frame.copy()
-    if s:
-      p[:, :3] += rng.normal(0.0, 0.3, (len(p), 3)).astype(np.float32)
-    p[:, 4] = 0.05 * s
-    out.append(p)
-  return np.concatenate(out)
+  return jittered_sweeps(frame, 10, seed=seed)
 
 
 def naive_voxelize(points: np.ndarray) -> int:

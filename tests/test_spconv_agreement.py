@@ -24,6 +24,7 @@ spconv = pytest.importorskip("spconv.pytorch")
 import jax.numpy as jnp  # noqa: E402
 
 from conftest import SHARED_DATA  # noqa: E402
+from mambakd_jax.bench.complexity import jittered_sweeps  # noqa: E402
 from mambakd_jax.data.voxelize import spatial_shape, voxelize  # noqa: E402
 from mambakd_jax.ops.sparse import kernel_from_spconv, subm_conv3d  # noqa: E402
 
@@ -45,18 +46,6 @@ def _nuscenes_frame() -> np.ndarray:
   if not files:
     pytest.skip(f"nuScenes frame not found under {SHARED_DATA}")
   return np.fromfile(files[0], np.float32).reshape(-1, 5)
-
-
-def _jittered_sweeps(frame: np.ndarray, sweeps: int, seed: int = 0) -> np.ndarray:
-  rng = np.random.default_rng(seed)
-  out = []
-  for s in range(sweeps):
-    p = frame.copy()
-    if s:
-      p[:, :3] += rng.normal(0.0, 0.3, (len(p), 3)).astype(np.float32)
-    p[:, 4] = 0.05 * s
-    out.append(p)
-  return np.concatenate(out)
 
 
 def _spconv_voxelize(points, pcr, vs, max_voxels):
@@ -90,12 +79,12 @@ def test_voxelize_matches_point_to_voxel_on_nuscenes_frame():
 
 
 def test_voxelize_matches_point_to_voxel_on_ten_sweeps():
-  nv = _assert_same_voxels(_jittered_sweeps(_nuscenes_frame(), 10), NUSC_RANGE, NUSC_VOXEL, 200_000)
+  nv = _assert_same_voxels(jittered_sweeps(_nuscenes_frame(), 10), NUSC_RANGE, NUSC_VOXEL, 200_000)
   assert nv > 50_000
 
 
 def test_voxelize_capacity_overflow_keeps_the_same_voxels_as_spconv():
-  points = _jittered_sweeps(_nuscenes_frame(), 3)
+  points = jittered_sweeps(_nuscenes_frame(), 3)
   nv = _assert_same_voxels(points, NUSC_RANGE, NUSC_VOXEL, 9000)
   assert nv == 9000
 
@@ -119,7 +108,7 @@ def test_subm_conv3d_matches_spconv_submconv3d(impl):
   frame = _nuscenes_frame()
   shape = spatial_shape(NUSC_RANGE, NUSC_VOXEL)
   rows = []
-  for b, points in enumerate([frame, _jittered_sweeps(frame, 2, seed=3)[len(frame):]]):
+  for b, points in enumerate([frame, jittered_sweeps(frame, 2, seed=3)[len(frame):]]):
     r = voxelize(points, NUSC_RANGE, NUSC_VOXEL, 100_000)
     nv = int(r.mask.sum())
     rows.append(np.concatenate([np.full((nv, 1), b, np.int32), r.coords[:nv]], axis=1))

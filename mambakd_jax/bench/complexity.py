@@ -140,6 +140,25 @@ def stack_sweeps(points: np.ndarray, num_sweeps: int = 10, step_m: float = 0.5,
   return np.concatenate(out, axis=0)
 
 
+def jittered_sweeps(frame: np.ndarray, num_sweeps: int = 10, sigma_m: float = 0.3, dt_s: float = 0.05,
+                    seed: int = 0) -> np.ndarray:
+  """A dense multi-sweep cloud from one (P, 5) frame: the frame itself plus num_sweeps - 1 copies with
+  N(0, sigma_m) xyz jitter; column 4 (time lag) of copy k is k * dt_s. (P * num_sweeps, 5) float32.
+  Used by the sparse-op benchmark and the spconv agreement test (~10x the voxels of one sweep)."""
+  f = np.asarray(frame, np.float32)
+  if f.ndim != 2 or f.shape[1] != 5:
+    raise ValueError(f"frame must be (P, 5), got {f.shape}")
+  rng = np.random.default_rng(seed)
+  out = []
+  for k in range(int(num_sweeps)):
+    p = f.copy()
+    if k:
+      p[:, :3] += rng.normal(0.0, sigma_m, (len(p), 3)).astype(np.float32)
+    p[:, 4] = dt_s * k
+    out.append(p)
+  return np.concatenate(out)
+
+
 def synthetic_frame(config: Any, seed: int = 0, num_points: Optional[int] = None) -> np.ndarray:
   """A LiDAR-like frame inside the config's range: a ground ring pattern plus box-shaped objects."""
   rng = np.random.default_rng(seed)
