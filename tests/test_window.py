@@ -160,3 +160,33 @@ def test_bad_direction_raises():
   coords, mask = _coords()
   with pytest.raises(ValueError):
     window.window_sort_order(coords, mask, (1, 4, 4), (2, 2, 1), "z", False)
+
+
+@pytest.mark.parametrize("direction,shift", [("x", False), ("x", True), ("y", False), ("y", True)])
+def test_packed_key_sort_equals_lexicographic_reference(direction, shift):
+  """With batch_size the order is one packed int32 key; it must equal LION's lexicographic order
+  (and the multi-key path), padded rows last in row order."""
+  rng = np.random.default_rng(7)
+  shape, batch = (5, 9, 11), 3
+  cells = rng.choice(batch * 5 * 9 * 11, 200, replace=False)
+  b, rest = np.divmod(cells, 5 * 9 * 11)
+  z, rest = np.divmod(rest, 9 * 11)
+  y, x = np.divmod(rest, 11)
+  coords = np.stack([b, z, y, x], 1).astype(np.int32)
+  mask = rng.random(200) < 0.85
+  coords[~mask] = coords[0]                          # padded rows may repeat real coordinates
+  ref = lexi_reference(coords, mask, shape, (4, 3, 2), direction, shift)
+  packed = np.asarray(window.window_sort_order(coords, mask, shape, (4, 3, 2), direction, shift, batch))
+  multi = np.asarray(window.window_sort_order(coords, mask, shape, (4, 3, 2), direction, shift))
+  assert list(packed[: len(ref)]) == ref
+  np.testing.assert_array_equal(packed, multi)
+  np.testing.assert_array_equal(packed[len(ref):], np.flatnonzero(~mask))
+
+
+def test_packed_key_falls_back_when_it_would_overflow():
+  shape = (2048, 2048, 2048)                         # B * Nwin * Wvol >= 2**31: multi-key path
+  coords = np.array([[1, 5, 7, 9], [0, 2047, 0, 3], [1, 5, 7, 8], [0, 0, 0, 0]], np.int32)
+  mask = np.array([True, True, True, False])
+  ref = lexi_reference(coords, mask, shape, (8, 8, 8), "x", False)
+  perm = np.asarray(window.window_sort_order(coords, mask, shape, (8, 8, 8), "x", False, 2))
+  assert list(perm[:3]) == ref and perm[3] == 3

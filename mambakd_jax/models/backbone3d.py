@@ -72,7 +72,7 @@ def lion_layouts(voxels: SparseVoxels, window_shape: Sequence[int], group_size: 
   out = []
   for d in directions:
     perm = win_ops.window_sort_order(voxels.coords, voxels.mask, voxels.spatial_shape,
-                                     tuple(window_shape), d, bool(shift))
+                                     tuple(window_shape), d, bool(shift), voxels.batch_size)
     out.append(win_ops.make_groups(voxels.coords, voxels.mask, perm, voxels.batch_size,
                                    int(group_size), num_groups))
   return tuple(out)

@@ -19,8 +19,11 @@ from typing import Callable, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mambakd_jax.ops.sparse import _check_coords, _check_shape
+
+_INT32_MAX = 2 ** 31 - 1
 
 
 def _window_parts(coords: jax.Array, spatial_shape: Sequence[int], window_shape_xyz: Sequence[int],
@@ -54,17 +57,34 @@ def _window_parts(coords: jax.Array, spatial_shape: Sequence[int], window_shape_
   return c[:, 0], win, loc
 
 
+def _window_key_space(spatial_shape: Sequence[int], window_shape_xyz: Sequence[int]) -> int:
+  """Number of distinct (window, local) pairs of one sample: the range of `win * Wvol + loc`."""
+  z_, y_, x_ = _check_shape(spatial_shape)
+  wx_, wy_, wz_ = (int(v) for v in window_shape_xyz)
+  nwin = (math.ceil(x_ / wx_) + 1) * (math.ceil(y_ / wy_) + 1) * (math.ceil(z_ / wz_) + 1)
+  return nwin * wx_ * wy_ * wz_
+
+
 def window_sort_order(coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[int],
-                      window_shape_xyz: Sequence[int], direction: str, shift: bool) -> jax.Array:
+                      window_shape_xyz: Sequence[int], direction: str, shift: bool,
+                      batch_size: Optional[int] = None) -> jax.Array:
   """Permutation (N,) int32: valid rows in LION's key order for `direction`, then padded rows.
 
-  Equivalent to argsort of LION's scalar key `(b*Nwin + win) * Wx*Wy*Wz + loc` but computed as
-  a multi-key sort so it never overflows.
+  LION's scalar key `(b*Nwin + win) * Wx*Wy*Wz + loc`. With `batch_size` given and the key
+  space B * Nwin * Wvol below 2**31 it is sorted as one int32 key (padded rows keyed past
+  every valid one; ~3x faster on CPU); otherwise as a multi-key sort that cannot overflow.
+  Both give the same permutation (valid keys are unique, padded rows keep their row order).
   """
   _check_coords(coords, mask)
   b, win, loc = _window_parts(coords, spatial_shape, window_shape_xyz, direction, shift)
-  invalid = (~mask).astype(jnp.int32)
   iota = jnp.arange(coords.shape[0], dtype=jnp.int32)
+  space = _window_key_space(spatial_shape, window_shape_xyz)
+  if batch_size is not None and int(batch_size) * space < _INT32_MAX:
+    vol = int(np.prod([int(v) for v in window_shape_xyz]))
+    key = jnp.where(mask, (b * (space // vol) + win) * vol + loc, _INT32_MAX)
+    _, perm = jax.lax.sort((key, iota), num_keys=1, is_stable=True)
+    return perm
+  invalid = (~mask).astype(jnp.int32)
   b = jnp.where(mask, b, 0)
   win = jnp.where(mask, win, 0)
   loc = jnp.where(mask, loc, 0)
@@ -178,7 +198,7 @@ def lion_layer_apply(features: jax.Array, coords: jax.Array, mask: jax.Array, sp
   Returns:
     (N, C'); padded rows are zero.
   """
-  perm = window_sort_order(coords, mask, spatial_shape, window_shape, direction, shift)
+  perm = window_sort_order(coords, mask, spatial_shape, window_shape, direction, shift, batch_size)
   layout = make_groups(coords, mask, perm, batch_size, group_size, num_groups)
   out = fn(gather_groups(features, layout), layout.win_mask)
   zeros = jnp.zeros(features.shape[:1] + out.shape[-1:], out.dtype)
