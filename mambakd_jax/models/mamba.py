@@ -29,7 +29,6 @@ A_log, A_b_log, D, D_b, norm (LayerNorm scale / bias).
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Optional, Tuple
 
@@ -120,70 +119,27 @@ def _unpack(y: Array, dest: Array) -> Array:
   return jnp.take_along_axis(y, dest[..., None], axis=1)
 
 
-def _shift(x: Array, s: int, anti_causal: bool) -> Array:
-  """x delayed by s steps along L with zeros shifted in: x[t - s] (anti-causal: x[t + s])."""
-  if s == 0:
-    return x
-  zeros = jnp.zeros_like(x[:, :s])
-  if anti_causal:
-    return jnp.concatenate([x[:, s:], zeros], axis=1)
-  return jnp.concatenate([zeros, x[:, :-s]], axis=1)
-
-
-def _conv1d_primal(x, kernel, bias, anti_causal):
-  k_size = kernel.shape[0]
-  out = x * kernel[k_size - 1] + bias
-  for k in range(k_size - 1):
-    out = out + kernel[k] * _shift(x, k_size - 1 - k, anti_causal)
-  return out
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _conv1d(x, kernel, bias, anti_causal):
-  return _conv1d_primal(x, kernel, bias, anti_causal)
-
-
-def _conv1d_fwd(x, kernel, bias, anti_causal):
-  return _conv1d_primal(x, kernel, bias, anti_causal), (x, kernel)
-
-
-def _conv1d_bwd(anti_causal, res, g):
-  # The transpose of a causal conv is the anti-causal conv with the same taps (and vice versa);
-  # each tap's gradient is one fused multiply + column sum (XLA's own transpose of the shifted
-  # adds was ~5x slower on CPU).
-  x, kernel = res
-  k_size = kernel.shape[0]
-  dx = g * kernel[k_size - 1]
-  dk = [None] * k_size
-  for k in range(k_size):
-    s = k_size - 1 - k
-    if s:
-      dx = dx + kernel[k] * _shift(g, s, not anti_causal)
-    dk[k] = jnp.sum(g * _shift(x, s, anti_causal), axis=(0, 1))
-  return dx, jnp.stack(dk).astype(kernel.dtype), jnp.sum(g, axis=(0, 1)).astype(kernel.dtype)
-
-
-_conv1d.defvjp(_conv1d_fwd, _conv1d_bwd)
-
-
 def depthwise_conv1d(x: Array, kernel: Array, bias: Array, anti_causal: bool = False) -> Array:
   """Depthwise conv over L, output length L, zero padding.
 
   Causal: out[t] = sum_k kernel[k] * x[t - (K-1) + k] (PyTorch Conv1d with K-1 left padding).
   Anti-causal: out[t] = sum_k kernel[k] * x[t + (K-1) - k], i.e. the causal conv of the
-  L-flipped sequence, flipped back. Shifted adds with a hand-written VJP (reverse mode only).
+  L-flipped sequence, flipped back.
 
   Args:
     x: (G, L, C); kernel: (K, C); bias: (C,).
   Returns:
     (G, L, C).
   """
-  if x.ndim != 3 or kernel.ndim != 2 or kernel.shape[1] != x.shape[2] or bias.shape != (x.shape[2],):
-    raise ValueError(f"depthwise_conv1d: x (G, L, C), kernel (K, C), bias (C,); got {x.shape}, "
-                     f"{kernel.shape}, {bias.shape}")
-  if kernel.shape[0] > x.shape[1]:  # taps beyond the sequence only ever read padding
-    kernel = kernel[kernel.shape[0] - x.shape[1]:]
-  return _conv1d(x, kernel, bias, bool(anti_causal))
+  k_size = kernel.shape[0]
+  length = x.shape[1]
+  pad = ((0, 0), (k_size - 1, 0), (0, 0)) if not anti_causal else ((0, 0), (0, k_size - 1), (0, 0))
+  xp = jnp.pad(x, pad)
+  out = jnp.zeros_like(x) + bias
+  for k in range(k_size):
+    start = k if not anti_causal else k_size - 1 - k
+    out = out + kernel[k] * jax.lax.dynamic_slice_in_dim(xp, start, length, axis=1)
+  return out
 
 
 class DepthwiseConv1D(nn.Module):
