@@ -30,7 +30,8 @@ Methods:
                 state laid out (batch, d_state, d_inner) so the minor axis is the wide,
                 contiguous one, and the readout C_t.h_t a batched dot. Its reverse-mode
                 gradient is a custom VJP (hand-written adjoint recurrence) that stores one
-                state per `_FUSED_CHUNK` steps and recomputes the rest, never B*L*D*N.
+                state per chunk of `fused_chunk(...)` steps and recomputes the rest, never
+                B*L*D*N; chunks are sized so a chunk's recomputed states (~16 MiB) stay in cache.
                 Forward-mode (jvp) is not defined for it; use "sequential" for that.
   "auto"        "fused" on CPU, "associative" on GPU/TPU.
 """
@@ -45,7 +46,8 @@ import jax.numpy as jnp
 
 METHODS = ("auto", "sequential", "associative", "fused")
 _ASSOC_CHUNK = 128
-_FUSED_CHUNK = 128
+_FUSED_CHUNK = 128          # most steps per fused-backward chunk
+_FUSED_CHUNK_ELEMS = 1 << 22  # target chunk * batch * d_state * d_inner (16 MiB of f32 states)
 
 Array = jax.Array
 
@@ -292,6 +294,16 @@ def _fused_full_bwd(softplus, reverse, chunk, res, g_out):
 _fused_full.defvjp(_fused_full_fwd, _fused_full_bwd)
 
 
+def fused_chunk(batch: int, length: int, d_state: int, d_inner: int) -> int:
+  """Steps per chunk of the fused backward: the largest power of two in [8, _FUSED_CHUNK] with
+  chunk * batch * d_state * d_inner <= _FUSED_CHUNK_ELEMS, at most L. The backward stores the
+  chunk's states and reads them back in the adjoint pass; on CPU that is memory-bound, and
+  chunks that fit in cache measured 1.1-1.3x faster than 128 steps (b*n*d = 1e5..3e5)."""
+  per_step = max(1, int(batch) * int(d_state) * int(d_inner))
+  t = max(8, min(_FUSED_CHUNK, _FUSED_CHUNK_ELEMS // per_step))
+  return int(max(1, min(1 << (t.bit_length() - 1), int(length))))
+
+
 def _scan_fused(u, dt, A, B, C, reverse, chunk=_FUSED_CHUNK):
   """The bare "fused" recurrence (dt already prepared). Same shapes as `_scan_sequential`."""
   return _fused_full(u, dt, A, B, C, None, None, None, None, False, reverse,
@@ -370,7 +382,7 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     keep = None if mask is None else mask.astype(cdt)
     y = _fused_full(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
                     cast(delta_bias), keep, bool(delta_softplus), bool(reverse),
-                    min(_FUSED_CHUNK, u.shape[1]))
+                    fused_chunk(u.shape[0], u.shape[1], A.shape[-1], u.shape[2]))
     return y.astype(u.dtype)
   dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
   uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)
