@@ -334,3 +334,36 @@ def test_per_row_A_matches_naive_and_per_row_gradients(reverse):
                                  rtol=1e-4, atol=1e-5, err_msg=f"{method} dA row {b}")
   with pytest.raises(ValueError, match="A must be"):
     selective_scan(x["u"], x["delta"], a_rows[:2], x["B"], x["C"])
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("batch", [64, 50])
+def test_fused_row_slabs_skip_empty_rows_values_and_grads(reverse, batch):
+  """Batches big enough for row slabs (some all-masked, one with a single live row, a ragged
+  last slab): fused values and gradients of every input equal the sequential reference; rows
+  with no live position give 0 and get 0 gradient."""
+  assert scan_lib.num_row_slabs(batch, True) > 1
+  rng = np.random.default_rng(batch + reverse)
+  x, mask = make_inputs(rng, batch, 5, 3, 2, with_mask=True)
+  mask[16:32] = False                     # a whole slab of padding rows (skipped)
+  mask[33:] = False
+  mask[33, 2] = True                      # one live position keeps its slab
+  a_rows = -rng.uniform(0.2, 2.0, (batch, 3, 2)).astype(np.float32)
+  args = [jnp.asarray(x[k]) for k in ("u", "delta")] + [jnp.asarray(a_rows)] + [
+      jnp.asarray(x[k]) for k in ("B", "C", "D", "z", "delta_bias")]
+
+  def loss(method):
+    def f(u, delta, a, b, c, d, z, bias):
+      y = scan_lib.selective_scan(u, delta, a, b, c, d, z, bias, True, mask=jnp.asarray(mask),
+                                  reverse=reverse, method=method)
+      return jnp.sum(jnp.sin(y) * y), y
+    return f
+
+  (lf, yf), gf = jax.value_and_grad(loss("fused"), argnums=tuple(range(8)), has_aux=True)(*args)
+  (ls, ys), gs = jax.value_and_grad(loss("sequential"), argnums=tuple(range(8)), has_aux=True)(*args)
+  np.testing.assert_allclose(np.asarray(yf), np.asarray(ys), rtol=1e-4, atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(yf)[16:32], 0.0)
+  for a, b in zip(gf, gs):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
+  dead = ~mask.any(axis=1)
+  assert np.all(np.asarray(gf[0])[dead] == 0) and np.all(np.asarray(gf[2])[dead] == 0)

@@ -211,22 +211,24 @@ class MambaBlock(nn.Module):
 
   def _bidirectional_scan(self, x_in: Array, z: Array, mask: Optional[Array]) -> Array:
     """y_fwd + y_bwd (G, L, d_inner) with ONE selective scan: the backward direction's inputs are
-    flipped along L and stacked under the forward's along the batch axis, with a per-row A.
-    (Same math as a forward scan plus a reverse scan; half the scan loops to compile and run.)"""
+    flipped along L and interleaved with the forward's along the batch axis (row 2g forward,
+    2g + 1 backward of group g), with a per-row A. (Same math as a forward scan plus a reverse
+    scan; half the scan loops to compile and run; all-padding groups stay whole rows at the end,
+    which the fused scan skips.)"""
     g = x_in.shape[0]
     fwd = self._direction(x_in, "", backward=False)
     bwd = self._direction(x_in, "_b", backward=True)
     flip = lambda t: jnp.flip(t, axis=1)
-    u, delta, b_mat, c_mat = (jnp.concatenate([f, flip(b)], 0) for f, b in zip(fwd[:4], bwd[:4]))
-    a = jnp.concatenate([jnp.broadcast_to(fwd[4], (g,) + fwd[4].shape),
-                         jnp.broadcast_to(bwd[4], (g,) + bwd[4].shape)], 0)
-    m = None if mask is None else jnp.concatenate([mask, flip(mask)], 0)
+    interleave = lambda f, b: jnp.stack([f, b], axis=1).reshape((2 * g,) + f.shape[1:])
+    u, delta, b_mat, c_mat = (interleave(f, flip(b)) for f, b in zip(fwd[:4], bwd[:4]))
+    a = jnp.broadcast_to(jnp.stack([fwd[4], bwd[4]])[None], (g, 2) + fwd[4].shape)
+    a = a.reshape((2 * g,) + fwd[4].shape)
+    m = None if mask is None else interleave(mask, flip(mask))
     y = selective_scan(u, delta, a, b_mat, c_mat, None, None, None, True, mask=m,
                        method=self.scan_method)
-    gate = jax.nn.silu(z)
-    y_f = (y[:g] + u[:g] * fwd[5].astype(u.dtype)) * gate
-    y_b = flip(y[g:] + u[g:] * bwd[5].astype(u.dtype)) * gate
-    out = y_f + y_b
+    pair = lambda t: t.reshape((g, 2) + t.shape[1:])
+    y = pair(y) + pair(u) * jnp.stack([fwd[5], bwd[5]]).astype(u.dtype)[None, :, None, :]
+    out = (y[:, 0] + flip(y[:, 1])) * jax.nn.silu(z)
     if mask is not None:
       out = jnp.where(mask[..., None], out, jnp.zeros((), out.dtype))
     return out

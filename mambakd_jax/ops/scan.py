@@ -32,7 +32,9 @@ Methods:
                 gradient is a custom VJP (hand-written adjoint recurrence) that stores one
                 state per chunk of `fused_chunk(...)` steps and recomputes the rest, never
                 B*L*D*N; chunks are sized so a chunk's recomputed states (~16 MiB) stay in cache.
-                Forward-mode (jvp) is not defined for it; use "sequential" for that.
+                Forward-mode (jvp) is not defined for it; use "sequential" for that. With a
+                mask and >= 32 rows, the rows run in up to 4 slabs and a slab with no unmasked
+                position is skipped (`num_row_slabs`): LION's unused groups cost nothing.
   "auto"        "fused" on CPU, "associative" on GPU/TPU.
 """
 
@@ -340,6 +342,54 @@ def _scan_associative(u, dt, A, B, C, reverse, chunk=_ASSOC_CHUNK):
   return _from_chunks(ys, length)
 
 
+# Row slabs of the fused path: padded inputs (LION's unused groups) are whole rows at the end of
+# the batch; the rows are cut into at most _MAX_SLABS slabs of >= _SLAB_MIN_ROWS rows and a slab
+# with no unmasked position is skipped (lax.cond), forward and backward.
+_MAX_SLABS = 4
+_SLAB_MIN_ROWS = 16
+
+
+def num_row_slabs(batch: int, masked: bool) -> int:
+  """How many row slabs the fused path cuts a (batch, L, .) scan into (1 = no skipping)."""
+  return 1 if not masked else max(1, min(_MAX_SLABS, int(batch) // _SLAB_MIN_ROWS))
+
+
+def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse):
+  """`_fused_full` over row slabs, skipping slabs whose rows are all masked (their output is 0,
+  exactly what the full scan gives there; gradients through skipped slabs are 0 too)."""
+  b, length, d = u.shape
+  k = num_row_slabs(b, keep is not None)
+  if k == 1:
+    return _fused_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
+                       fused_chunk(b, length, A.shape[-1], d))
+  rows = -(-b // k)
+  pad = rows * k - b
+
+  def slabs(x):
+    if x is None:
+      return None
+    if pad:
+      x = jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)], axis=0)
+    return x.reshape((k, rows) + x.shape[1:])
+
+  per_row_a = A.ndim == 3
+  chunk = fused_chunk(rows, length, A.shape[-1], d)
+  xs = {"u": slabs(u), "delta": slabs(delta), "B": slabs(B), "C": slabs(C), "z": slabs(z),
+        "keep": slabs(keep), "A": slabs(A) if per_row_a else None}
+
+  def one(x):
+    a = x["A"] if per_row_a else A
+
+    def run(_):
+      return _fused_full(x["u"], x["delta"], a, x["B"], x["C"], D, x["z"], delta_bias, x["keep"],
+                         softplus, reverse, chunk)
+
+    return jax.lax.cond(jnp.any(x["keep"] > 0), run, lambda _: jnp.zeros_like(x["u"]), None)
+
+  y = jax.lax.map(one, xs)
+  return y.reshape((rows * k, length, d))[:b]
+
+
 def default_method(backend: Optional[str] = None) -> str:
   """The method "auto" resolves to on `backend` (default: jax's default backend)."""
   backend = backend or jax.default_backend()
@@ -380,9 +430,8 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
   if method == "fused":
     cast = lambda x: None if x is None else x.astype(cdt)
     keep = None if mask is None else mask.astype(cdt)
-    y = _fused_full(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
-                    cast(delta_bias), keep, bool(delta_softplus), bool(reverse),
-                    fused_chunk(u.shape[0], u.shape[1], A.shape[-1], u.shape[2]))
+    y = _fused_skipping_empty_slabs(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
+                                    cast(delta_bias), keep, bool(delta_softplus), bool(reverse))
     return y.astype(u.dtype)
   dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
   uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)
