@@ -19,7 +19,6 @@ from typing import Callable, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mambakd_jax.ops.sparse import _check_coords, _check_shape
 
@@ -29,17 +28,9 @@ _INT32_MAX = 2 ** 31 - 1
 def _window_parts(coords: jax.Array, spatial_shape: Sequence[int], window_shape_xyz: Sequence[int],
                   direction: str, shift: bool) -> Tuple[jax.Array, jax.Array, jax.Array]:
   """(batch, window_id, local_id) int32 per row for the given direction."""
-  z_, y_, x_ = _check_shape(spatial_shape)
-  if len(window_shape_xyz) != 3 or min(window_shape_xyz) < 1:
-    raise ValueError(f"window_shape_xyz must be 3 positive ints (Wx, Wy, Wz), got {window_shape_xyz}")
-  wx_, wy_, wz_ = (int(v) for v in window_shape_xyz)
   if direction not in ("x", "y"):
     raise ValueError(f"direction must be 'x' or 'y', got {direction!r}")
-  nx = math.ceil(x_ / wx_) + 1
-  ny = math.ceil(y_ / wy_) + 1
-  nz = math.ceil(z_ / wz_) + 1
-  if nx * ny * nz >= 2 ** 31 or wx_ * wy_ * wz_ >= 2 ** 31:
-    raise ValueError("window index space overflows int32")
+  (nx, ny, nz), (wx_, wy_, wz_) = _window_counts(spatial_shape, window_shape_xyz)
   c = jnp.asarray(coords, jnp.int32)
   sx, sy, sz = (wx_ // 2, wy_ // 2, wz_ // 2) if shift else (0, 0, 0)
   x = c[:, 3] + sx
@@ -57,12 +48,16 @@ def _window_parts(coords: jax.Array, spatial_shape: Sequence[int], window_shape_
   return c[:, 0], win, loc
 
 
-def _window_key_space(spatial_shape: Sequence[int], window_shape_xyz: Sequence[int]) -> int:
-  """Number of distinct (window, local) pairs of one sample: the range of `win * Wvol + loc`."""
+def _window_counts(spatial_shape: Sequence[int], window_shape_xyz: Sequence[int]):
+  """((nx, ny, nz) windows per axis, one extra for the half-window shift; (Wx, Wy, Wz))."""
   z_, y_, x_ = _check_shape(spatial_shape)
+  if len(window_shape_xyz) != 3 or min(window_shape_xyz) < 1:
+    raise ValueError(f"window_shape_xyz must be 3 positive ints (Wx, Wy, Wz), got {window_shape_xyz}")
   wx_, wy_, wz_ = (int(v) for v in window_shape_xyz)
-  nwin = (math.ceil(x_ / wx_) + 1) * (math.ceil(y_ / wy_) + 1) * (math.ceil(z_ / wz_) + 1)
-  return nwin * wx_ * wy_ * wz_
+  counts = (math.ceil(x_ / wx_) + 1, math.ceil(y_ / wy_) + 1, math.ceil(z_ / wz_) + 1)
+  if math.prod(counts) >= _INT32_MAX or wx_ * wy_ * wz_ >= _INT32_MAX:
+    raise ValueError("window index space overflows int32")
+  return counts, (wx_, wy_, wz_)
 
 
 def window_sort_order(coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[int],
@@ -72,16 +67,16 @@ def window_sort_order(coords: jax.Array, mask: jax.Array, spatial_shape: Sequenc
 
   LION's scalar key `(b*Nwin + win) * Wx*Wy*Wz + loc`. With `batch_size` given and the key
   space B * Nwin * Wvol below 2**31 it is sorted as one int32 key (padded rows keyed past
-  every valid one; ~3x faster on CPU); otherwise as a multi-key sort that cannot overflow.
+  every valid one; ~2x faster on CPU); otherwise as a multi-key sort that cannot overflow.
   Both give the same permutation (valid keys are unique, padded rows keep their row order).
   """
   _check_coords(coords, mask)
   b, win, loc = _window_parts(coords, spatial_shape, window_shape_xyz, direction, shift)
   iota = jnp.arange(coords.shape[0], dtype=jnp.int32)
-  space = _window_key_space(spatial_shape, window_shape_xyz)
-  if batch_size is not None and int(batch_size) * space < _INT32_MAX:
-    vol = int(np.prod([int(v) for v in window_shape_xyz]))
-    key = jnp.where(mask, (b * (space // vol) + win) * vol + loc, _INT32_MAX)
+  counts, wshape = _window_counts(spatial_shape, window_shape_xyz)
+  nwin, vol = math.prod(counts), math.prod(wshape)
+  if batch_size is not None and int(batch_size) * nwin * vol < _INT32_MAX:
+    key = jnp.where(mask, (b * nwin + win) * vol + loc, _INT32_MAX)
     _, perm = jax.lax.sort((key, iota), num_keys=1, is_stable=True)
     return perm
   invalid = (~mask).astype(jnp.int32)
