@@ -57,11 +57,6 @@ def load_frame() -> np.ndarray:
   return np.fromfile(files[0], np.float32).reshape(-1, 5)
 
 
-def ten_sweeps(frame: np.ndarray, seed: int = 0) -> np.ndarray:
-  """The frame + 9 copies with 0.3 m Gaussian xyz jitter and a time-lag column (0.05 s apart)."""
-  return jittered_sweeps(frame, 10, seed=seed)
-
-
 def naive_voxelize(points: np.ndarray) -> int:
   """Per-point Python loop with a dict (first-appearance order); returns the voxel count."""
   slots = {}
@@ -216,7 +211,7 @@ def main() -> None:
        f"jax {jax.__version__} on {jax.devices()[0].platform} | numpy {np.__version__} | "
        f"load avg at start {load[0]:.1f}")
   frame = load_frame()
-  sweeps = ten_sweeps(frame)
+  sweeps = jittered_sweeps(frame, 10)  # frame + 9 copies, 0.3 m jitter, 0.05 s apart
   peer = load_spconv()
   if peer is not None:
     import spconv
