@@ -47,9 +47,9 @@ def main(argv: Optional[List[str]] = None) -> int:
   teacher_dir = os.path.join(a.workdir, "teacher", "seed0")
   teacher = common.train_and_eval(t_cfg, teacher_dir, a, 0, data_dir)
   results = {"teacher": [teacher]}
-  for m in methods:
-    results[m] = []
-    for s in seeds:
+  results.update({m: [] for m in methods})
+  for s in seeds:   # seed-major: an interrupted sweep leaves complete, paired seeds behind
+    for m in methods:
       run = os.path.join(a.workdir, f"{a.student}_{m}", f"seed{s}")
       results[m].append(common.distill_and_eval(s_cfg, t_cfg, teacher_dir, run, a, s, data_dir, m))
       print(f"{m} seed {s}: mAP {results[m][-1]['mAP']:.4f} NDS {results[m][-1]['NDS']:.4f}", flush=True)
