@@ -1,0 +1,86 @@
+"""The persistent-cache guard: executables with too many object files are neither written nor loaded."""
+
+import os
+import uuid
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mambakd_jax import compile_cache
+
+
+def _multi_kernel_fn(tag: float, layers: int = 6):
+  """A function XLA:CPU compiles into several kernels (reductions split the fusions)."""
+  def f(x):
+    for i in range(layers):
+      x = jnp.tanh(x * (tag + i)) - jnp.max(x, axis=i % 2, keepdims=True)
+    return x
+  return f
+
+
+def _entries(cache_dir: str, module: str):
+  return [f for f in os.listdir(cache_dir) if f.startswith(f"jit_{module}-") and f.endswith("-cache")]
+
+
+def test_object_count_counts_elf_images():
+  assert compile_cache.object_count(b"xx\x7fELFabc\x7fELF" + b"\x00" * 10) == 2
+  assert compile_cache.object_count(b"no objects") == 0
+
+
+def test_serialized_cpu_executable_objects_grow_with_kernels():
+  def objects(layers):
+    compiled = jax.jit(_multi_kernel_fn(1.0, layers)).lower(jnp.ones((8, 8))).compile()
+    return compile_cache.object_count(compiled.runtime_executable().serialize())
+  small, big = objects(6), objects(24)
+  assert 2 <= small < big
+
+
+def test_guarded_read_treats_oversized_entry_as_miss():
+  calls = []
+  store = {"small": b"\x7fELF" * 2, "big": b"\x7fELF" * 5}
+
+  class FakeCache:
+    def get(self, key):
+      return store.get(key)
+
+  def read(key, *args):
+    calls.append(key)
+    return ("executable", 1)
+
+  guarded = compile_cache._guarded_read(read, lambda backend: FakeCache(), lambda b: b, max_objects=3)
+  assert guarded("small", None, None, None) == ("executable", 1)
+  assert guarded("big", None, None, None) == (None, None)
+  assert guarded("absent", None, None, None) == ("executable", 1)   # jax's own miss path decides
+  assert calls == ["small", "absent"]
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="object-file counting is about XLA:CPU executables")
+def test_oversized_executables_are_not_written_to_the_persistent_cache():
+  cache_dir = jax.config.jax_compilation_cache_dir
+  if not cache_dir:
+    pytest.skip("persistent cache not enabled in this session")
+  old_min = jax.config.jax_persistent_cache_min_compile_time_secs
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  tag = 1.0 + (uuid.uuid4().int % 10_000) * 1e-4          # a fresh cache key every run
+  x = jnp.ones((8, 8))
+  try:
+    def kept(x):
+      return _multi_kernel_fn(tag)(x)
+
+    def refused(x):
+      return _multi_kernel_fn(tag + 0.5)(x)
+
+    compile_cache.guard_oversized_entries(max_objects=10_000)
+    want = np.asarray(jax.jit(kept)(x))
+    assert _entries(cache_dir, "kept"), "a small executable is cached"
+    compile_cache.guard_oversized_entries(max_objects=1)
+    jax.jit(refused)(x).block_until_ready()
+    assert not _entries(cache_dir, "refused"), "an executable over the limit is not cached"
+    # an existing entry over the (now lower) limit is a miss: recompiled, same values, no crash
+    jax.clear_caches()
+    np.testing.assert_allclose(np.asarray(jax.jit(kept)(x)), want)
+  finally:
+    compile_cache.guard_oversized_entries()
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
