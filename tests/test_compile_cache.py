@@ -30,8 +30,10 @@ def test_object_count_counts_elf_images():
 
 
 def test_serialized_cpu_executable_objects_grow_with_kernels():
+  tag = 1.0 + (uuid.uuid4().int % 10_000) * 1e-4   # compiled here, not loaded from the persistent cache
+
   def objects(layers):
-    compiled = jax.jit(_multi_kernel_fn(1.0, layers)).lower(jnp.ones((8, 8))).compile()
+    compiled = jax.jit(_multi_kernel_fn(tag, layers)).lower(jnp.ones((8, 8))).compile()
     return compile_cache.object_count(compiled.runtime_executable().serialize())
   small, big = objects(6), objects(24)
   assert 2 <= small < big
@@ -84,3 +86,15 @@ def test_oversized_executables_are_not_written_to_the_persistent_cache():
   finally:
     compile_cache.guard_oversized_entries()
     jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
+
+
+def test_enabling_the_cache_installs_the_guard(tmp_path):
+  from jax._src import compilation_cache as cc
+  old = jax.config.jax_compilation_cache_dir
+  try:
+    assert compile_cache.enable_compilation_cache(str(tmp_path)) == str(tmp_path)
+    assert hasattr(cc.get_executable_and_time, "_unguarded")
+    assert hasattr(cc.put_executable_and_time, "_unguarded")
+    assert not hasattr(cc.get_executable_and_time._unguarded, "_unguarded"), "wrapped once, not stacked"
+  finally:
+    jax.config.update("jax_compilation_cache_dir", old)
