@@ -68,21 +68,34 @@ def test_oversized_executables_are_not_written_to_the_persistent_cache():
   tag = 1.0 + (uuid.uuid4().int % 10_000) * 1e-4          # a fresh cache key every run
   x = jnp.ones((8, 8))
   try:
-    def kept(x):
-      return _multi_kernel_fn(tag)(x)
+    def make_kept():   # a new function object each call: same module, so the same cache key
+      def kept(x):
+        return _multi_kernel_fn(tag)(x)
+      return kept
 
     def refused(x):
       return _multi_kernel_fn(tag + 0.5)(x)
 
     compile_cache.guard_oversized_entries(max_objects=10_000)
-    want = np.asarray(jax.jit(kept)(x))
+    want = np.asarray(jax.jit(make_kept())(x))
     assert _entries(cache_dir, "kept"), "a small executable is cached"
     compile_cache.guard_oversized_entries(max_objects=1)
     jax.jit(refused)(x).block_until_ready()
     assert not _entries(cache_dir, "refused"), "an executable over the limit is not cached"
     # an existing entry over the (now lower) limit is a miss: recompiled, same values, no crash
-    jax.clear_caches()
-    np.testing.assert_allclose(np.asarray(jax.jit(kept)(x)), want)
+    reads = []
+    real_read = compile_cache._guarded_read
+
+    def spy(read, *a, **k):
+      return real_read(lambda *args: reads.append(args[0]) or read(*args), *a, **k)
+
+    compile_cache._guarded_read = spy
+    try:
+      compile_cache.guard_oversized_entries(max_objects=1)
+    finally:
+      compile_cache._guarded_read = real_read
+    np.testing.assert_allclose(np.asarray(jax.jit(make_kept())(x)), want)
+    assert not reads, "the oversized entry was not handed to jax's loader"
   finally:
     compile_cache.guard_oversized_entries()
     jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
