@@ -20,6 +20,11 @@ def _multi_kernel_fn(tag: float, layers: int = 6):
   return f
 
 
+def _fresh_tag() -> float:
+  """A constant no earlier run used: the function gets a new cache key, so it is compiled, not loaded."""
+  return 1.0 + (uuid.uuid4().int % 10_000) * 1e-4
+
+
 def _entries(cache_dir: str, module: str):
   return [f for f in os.listdir(cache_dir) if f.startswith(f"jit_{module}-") and f.endswith("-cache")]
 
@@ -30,7 +35,7 @@ def test_object_count_counts_elf_images():
 
 
 def test_serialized_cpu_executable_objects_grow_with_kernels():
-  tag = 1.0 + (uuid.uuid4().int % 10_000) * 1e-4   # compiled here, not loaded from the persistent cache
+  tag = _fresh_tag()
 
   def objects(layers):
     compiled = jax.jit(_multi_kernel_fn(tag, layers)).lower(jnp.ones((8, 8))).compile()
@@ -65,7 +70,7 @@ def test_oversized_executables_are_not_written_to_the_persistent_cache():
     pytest.skip("persistent cache not enabled in this session")
   old_min = jax.config.jax_persistent_cache_min_compile_time_secs
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-  tag = 1.0 + (uuid.uuid4().int % 10_000) * 1e-4          # a fresh cache key every run
+  tag = _fresh_tag()
   x = jnp.ones((8, 8))
   try:
     def make_kept():   # a new function object each call: same module, so the same cache key
