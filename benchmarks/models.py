@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 from mambakd_jax.bench import complexity as cx  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-FRAME = os.path.join(ROOT, "..", "shared", "data", "mmdet3d_demo_nuscenes",
+FRAME = os.path.join(ROOT, "tests", "data", "mmdet3d_demo_nuscenes",
                      "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin")
 # The paper's Table (width 3DB/BB/DH, depth 3DB; params M, activations M, latency ms on an A4000).
 PAPER = {

@@ -45,15 +45,15 @@ from mambakd_jax.ops import sparse, window
 PCR = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
 VS = [0.3, 0.3, 0.25]
 SHAPE = (32, 360, 360)
-FRAME_GLOB = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "mmdet3d_demo_nuscenes",
+# The real nuScenes frame kept in the repository (tests/data/README.md).
+FRAME_GLOB = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "data", "mmdet3d_demo_nuscenes",
                           "*.pcd.bin")
-FRAME_FALLBACK = "/work/shared/data/mmdet3d_demo_nuscenes/*.pcd.bin"
 
 
 def load_frame() -> np.ndarray:
-  files = sorted(glob.glob(FRAME_GLOB)) or sorted(glob.glob(FRAME_FALLBACK))
+  files = sorted(glob.glob(FRAME_GLOB))
   if not files:
-    raise SystemExit("nuScenes demo frame not found under ../shared/data/mmdet3d_demo_nuscenes")
+    raise SystemExit("nuScenes demo frame not found under tests/data/mmdet3d_demo_nuscenes")
   return np.fromfile(files[0], np.float32).reshape(-1, 5)
 
 

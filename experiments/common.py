@@ -14,7 +14,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if REPO not in sys.path:
   sys.path.insert(0, REPO)
-SHARED_DATA = os.path.normpath(os.path.join(REPO, "..", "shared", "data"))
+# The real LiDAR frames kept in the repository (sources and licences: tests/data/README.md).
+SHARED_DATA = os.path.join(REPO, "tests", "data")
 
 
 def enable_cache() -> None:

@@ -1,10 +1,10 @@
 """Robot demo: the deployed detector + the pedestrian-in-path stop check on real LiDAR frames.
 
-    python experiments/robot_demo.py --model WORKDIR_OR_ARTIFACT [--data ../shared/data]
+    python experiments/robot_demo.py --model WORKDIR_OR_ARTIFACT [--data tests/data]
     python experiments/robot_demo.py --random-init student_h --scale demo   # latency only
 
 Runs `mambakd_jax.deploy.Detector` (batch 1, warm compiled) on the nuScenes key frame
-(.pcd.bin), the KITTI frame (.bin) and the Livox frame (.csv) of `../shared/data/`, applies the
+(.pcd.bin), the KITTI frame (.bin) and the Livox frame (.csv) of `tests/data/`, applies the
 forward-corridor check (`deploy.safety`) to the detections and, where the frame has annotations,
 to its ground-truth boxes too, and prints the per-frame latency. With `--random-init` the
 detector has untrained weights: its detections are meaningless and only the latency counts (the
@@ -43,7 +43,7 @@ KITTI_NAMES = {0: "pedestrian", 1: "bicycle", 2: "car", 3: "car", 4: "truck", 5:
 
 
 def load_gt(path: str) -> Optional[Dict[str, Any]]:
-  """GT boxes (N, 7) with z = centre and lower-case class names, from the shared JSON copies."""
+  """GT boxes (N, 7) with z = centre and lower-case class names, from the JSON copies in tests/data."""
   with open(path) as f:
     d = json.load(f)
   boxes, names = [], []

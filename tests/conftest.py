@@ -6,9 +6,9 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import pytest  # noqa: E402
 
-# The real LiDAR frames of ../shared/data (beside the repository checkout, as in CI).
-SHARED_DATA = os.environ.get("MAMBAKD_SHARED_DATA") or os.path.normpath(
-    os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data"))
+# The real LiDAR frames kept in the repository (sources and licences: tests/data/README.md).
+DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+SHARED_DATA = DATA_DIR   # older name, still imported by some tests
 from hypothesis import settings  # noqa: E402
 
 settings.register_profile("ci", deadline=None, max_examples=25, derandomize=True)

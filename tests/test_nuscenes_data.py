@@ -9,7 +9,7 @@ from pyquaternion import Quaternion
 from mambakd_jax.config import NUSCENES_CLASSES
 from mambakd_jax.data import gt_database, io as pio, nuscenes as nu, synthetic
 
-from conftest import SHARED_DATA as DATA
+from conftest import DATA_DIR as DATA
 NUS_DEMO = os.path.join(DATA, "mmdet3d_demo_nuscenes",
                         "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin")
 KITTI = os.path.join(DATA, "mmdet3d_demo_kitti", "000008.bin")

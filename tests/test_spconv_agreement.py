@@ -23,7 +23,7 @@ spconv = pytest.importorskip("spconv.pytorch")
 
 import jax.numpy as jnp  # noqa: E402
 
-from conftest import SHARED_DATA  # noqa: E402
+from conftest import DATA_DIR  # noqa: E402
 from mambakd_jax.bench.complexity import jittered_sweeps  # noqa: E402
 from mambakd_jax.data.voxelize import spatial_shape, voxelize  # noqa: E402
 from mambakd_jax.ops.sparse import kernel_from_spconv, subm_conv3d  # noqa: E402
@@ -42,9 +42,9 @@ def _one_thread():
 
 
 def _nuscenes_frame() -> np.ndarray:
-  files = sorted(glob.glob(os.path.join(SHARED_DATA, "mmdet3d_demo_nuscenes", "*.pcd.bin")))
+  files = sorted(glob.glob(os.path.join(DATA_DIR, "mmdet3d_demo_nuscenes", "*.pcd.bin")))
   if not files:
-    pytest.skip(f"nuScenes frame not found under {SHARED_DATA}")
+    pytest.skip(f"nuScenes frame not found under {DATA_DIR}")
   return np.fromfile(files[0], np.float32).reshape(-1, 5)
 
 
