@@ -36,6 +36,10 @@ Methods:
                 mask and >= 32 rows, the rows run in up to 4 slabs and a slab with no unmasked
                 position is skipped (`num_row_slabs`): LION's unused groups cost nothing.
   "auto"        "fused" on CPU, "associative" on GPU/TPU.
+  "pallas"      a Pallas kernel for the Triton GPU backend (`ops/scan_pallas.py`): one program per
+                (row, channel block) holds its state in registers over an in-kernel loop over L;
+                custom-VJP backward from states saved per chunk. Interpret mode on CPU (tests).
+                Not a default until measured on a GPU; it is meant to become "auto"'s GPU choice.
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-METHODS = ("auto", "sequential", "associative", "fused")
+METHODS = ("auto", "sequential", "associative", "fused", "pallas")
 _ASSOC_CHUNK = 128
 _FUSED_CHUNK = 128          # most steps per fused-backward chunk
 _FUSED_CHUNK_ELEMS = 1 << 22  # target chunk * batch * d_state * d_inner (16 MiB of f32 states)
@@ -416,7 +420,7 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     delta_softplus: apply softplus to delta (+ bias).
     mask: optional (batch, L) bool; False positions are inert and output 0.
     reverse: scan from the last position to the first.
-    method: "auto" | "sequential" | "associative" | "fused".
+    method: "auto" | "sequential" | "associative" | "fused" | "pallas".
 
   Returns:
     y: (batch, L, d_inner) in u's dtype.
@@ -426,6 +430,10 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     method = default_method()
   if u.shape[1] == 0:
     return jnp.zeros_like(u)
+  if method == "pallas":
+    from mambakd_jax.ops.scan_pallas import selective_scan_pallas  # imports Pallas only when used
+    return selective_scan_pallas(u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus),
+                                 mask=mask, reverse=bool(reverse))
   cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
   if method == "fused":
     cast = lambda x: None if x is None else x.astype(cdt)
