@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import shapely
 from hypothesis import given, settings, strategies as st
 
 from mambakd_jax.distill import losses
@@ -17,24 +18,28 @@ VS = (0.5, 0.5, 1.0)                   # x, y, z metres
 PCR = (-2.0, -2.0, -2.0, 2.0, 2.0, 2.0)
 
 
-def _inside_np(p, box):
-  """Point p (3,) in box (7,), closed boundary, rotation by yaw about z."""
-  d = p - box[:3]
+def _overlaps_np(lo, box):
+  """Cell [lo, lo + VS) and box (7,) overlap: shapely BEV intersection area > 0 and open z intervals meet."""
   c, s = math.cos(box[6]), math.sin(box[6])
-  lx, ly = c * d[0] + s * d[1], -s * d[0] + c * d[1]
-  return abs(lx) <= box[3] / 2 and abs(ly) <= box[4] / 2 and abs(d[2]) <= box[5] / 2
+  hx, hy = box[3] / 2, box[4] / 2
+  foot = shapely.Polygon([(box[0] + c * u - s * v, box[1] + s * u + c * v)
+                          for u, v in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy))])
+  cell = shapely.box(lo[0], lo[1], lo[0] + VS[0], lo[1] + VS[1])
+  return (cell.intersection(foot).area > 0 and lo[2] < box[2] + box[5] / 2
+          and box[2] - box[5] / 2 < lo[2] + VS[2])
 
 
 def naive_kd(t_coords, t_mask, t_feat, s_coords, s_mask, s_feat, boxes, box_mask, box_aware=True):
-  """Literal transcription: I_T, I_S as coordinate sets inside the union of boxes, mean ||.||^2."""
+  """Literal transcription: I_T, I_S as coordinate sets whose cells overlap the union of boxes, mean ||.||^2."""
   def selected(coords, mask):
     out = {}
     for i, (c, m) in enumerate(zip(coords, mask)):
       if not m:
         continue
       b, z, y, x = (int(v) for v in c)
-      centre = np.array([(x + 0.5) * VS[0] + PCR[0], (y + 0.5) * VS[1] + PCR[1], (z + 0.5) * VS[2] + PCR[2]])
-      if box_aware and not any(box_mask[b, j] and _inside_np(centre, boxes[b, j]) for j in range(boxes.shape[1])):
+      lo = np.array([x * VS[0] + PCR[0], y * VS[1] + PCR[1], z * VS[2] + PCR[2]])
+      if box_aware and not any(box_mask[b, j] and _overlaps_np(lo, boxes[b, j].astype(np.float64))
+                               for j in range(boxes.shape[1])):
         continue
       out[(b, z, y, x)] = i
     return out
@@ -117,7 +122,8 @@ def test_hand_made_sets():
   boxes[:, 0, 3:6] = 1.2, 1.2, 4.0
   bmask = np.array([[True], [False]])
   t, s = (t_coords, t_mask, t_feat), (s_coords, s_mask, s_feat)
-  # Voxel (0,1,3,3) centre (-0.25,-0.25,-0.5) and (0,1,3,4) centre (0.25,-0.25,-0.5) are inside.
+  # The box covers x, y in [-0.6, 0.6]: cells (0,1,3,3) [-0.5,0]^2 and (0,1,3,4) overlap it, (0,2,0,0)
+  # [-2,-1.5]^2 and the student's (0,3,7,7) do not.
   expect = ((0 - 1) ** 2 + (1 - 1) ** 2 + (2 - 1) ** 2 + (3 - 1) ** 2) / 2
   assert _run(t, s, boxes, bmask) == (pytest.approx(expect), 2)
   assert naive_kd(*t, *s, boxes, bmask)[0] == pytest.approx(expect)

@@ -5,9 +5,9 @@ Box-aware feature KD:
   L_KD^Mamba = 1/|I_common| * sum_{i in I_common} || F_T[i, :] - phi(F_S[i, :]) ||_2^2
 
 where I_common = I_T ∩ I_S are the voxel coordinates that are valid in both the teacher and the
-(projected) student voxel sets and, when box-aware, whose centres lie in the union of the sample's GT
-boxes. Voxels are matched by coordinates (batch, z, y, x), not by row: the two sets can differ because
-voxel diffusion generates different voxels. The loss is 0 (not NaN) when I_common is empty.
+(projected) student voxel sets and, when box-aware, whose cells overlap the union of the sample's GT
+boxes (`voxels_in_boxes`). Voxels are matched by coordinates (batch, z, y, x), not by row: the two
+sets can differ because voxel diffusion generates different voxels. The loss is 0 (not NaN) when I_common is empty.
 
 Head KD (L_KD^head = w_cls L_cls + w_reg L_reg + w_hm L_hm, weights `config.distill.head_weights`):
   * hm: mean squared difference of the sigmoid heatmaps (dense, every cell and class);
@@ -26,7 +26,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
-from mambakd_jax.ops.boxes import points_in_any_box, rotated_iou_bev
+from mambakd_jax.ops.boxes import rotated_iou_bev
 from mambakd_jax.ops.sparse import key_space, linear_key
 from mambakd_jax.ops.voxels import SparseVoxels
 
@@ -57,21 +57,60 @@ def voxel_centres(coords: jax.Array, voxel_size: Sequence[float], pc_range: Sequ
   return (xyz + 0.5) * size + lo
 
 
+def cells_overlap_boxes(lo: jax.Array, size: jax.Array, boxes: jax.Array,
+                        box_mask: Optional[jax.Array] = None) -> jax.Array:
+  """(N, M) bool: the axis-aligned cell n and the rotated box m overlap with positive volume.
+
+  lo: (N, 3) cell minimum corners, size: (3,) cell size (x, y, z), boxes: (M, 7+) with z = box centre.
+  BEV: separating axis theorem for the cell square and the rotated footprint; the candidate axes are
+  the edge normals of both rectangles (x, y and the box's heading and its normal). The two overlap
+  with positive area iff on every axis the centre distance is below the sum of the projected
+  half-extents. z: the open intervals of the cell and of the box intersect. Touching is not overlap.
+  """
+  half = 0.5 * size
+  d = (lo[:, None, :2] + half[:2]) - boxes[None, :, :2]        # (N, M, 2) cell centre - box centre
+  c, s = jnp.cos(boxes[None, :, 6]), jnp.sin(boxes[None, :, 6])
+  ac, as_ = jnp.abs(c), jnp.abs(s)
+  hx, hy = 0.5 * boxes[None, :, 3], 0.5 * boxes[None, :, 4]
+  overlap = ((jnp.abs(d[..., 0]) < half[0] + hx * ac + hy * as_)                      # cell x axis
+             & (jnp.abs(d[..., 1]) < half[1] + hx * as_ + hy * ac)                    # cell y axis
+             & (jnp.abs(c * d[..., 0] + s * d[..., 1]) < hx + half[0] * ac + half[1] * as_)    # heading
+             & (jnp.abs(-s * d[..., 0] + c * d[..., 1]) < hy + half[0] * as_ + half[1] * ac))  # normal
+  zb = boxes[None, :, 2]
+  hz = 0.5 * boxes[None, :, 5]
+  overlap = overlap & (lo[:, None, 2] < zb + hz) & (zb - hz < lo[:, None, 2] + size[2])
+  if box_mask is not None:
+    overlap = overlap & box_mask[None, :]
+  return overlap
+
+
 def voxels_in_boxes(voxels: SparseVoxels, gt_boxes: jax.Array, gt_mask: jax.Array,
                     voxel_size: Sequence[float], pc_range: Sequence[float]) -> jax.Array:
-  """(N,) bool: valid voxel whose centre lies inside one of its own sample's (unmasked) GT boxes.
+  """(N,) bool: valid voxel whose cell overlaps one of its own sample's (unmasked) GT boxes.
 
-  gt_boxes: (B, M, 7+); gt_mask: (B, M).
+  The cell of voxel (b, z, y, x) is [idx * size + pc_min, (idx + 1) * size + pc_min) per axis, with
+  `voxel_size` the cell size at the voxels' level (base size times the level's stride, see
+  `level_voxel_size`). A voxel belongs to a box when its cell's BEV square overlaps the rotated box
+  footprint and its z-extent overlaps the box's z-extent (`cells_overlap_boxes`): at coarse levels
+  a cell can be larger than the box (the final nuScenes level has 4 m z cells), so its centre need
+  not lie inside the boxes it covers.
+
+  gt_boxes: (B, M, 7+) with z = box centre; gt_mask: (B, M).
   """
   if gt_boxes.ndim != 3 or gt_boxes.shape[-1] < 7 or gt_mask.shape != gt_boxes.shape[:2]:
     raise ValueError(f"gt_boxes must be (B, M, 7+) and gt_mask (B, M); got {gt_boxes.shape}, {gt_mask.shape}")
   if gt_boxes.shape[0] != voxels.batch_size:
     raise ValueError(f"gt_boxes batch {gt_boxes.shape[0]} != voxels.batch_size {voxels.batch_size}")
-  centres = voxel_centres(voxels.coords, voxel_size, pc_range)
+  if len(voxel_size) != 3 or len(pc_range) < 3:
+    raise ValueError(f"voxel_size needs 3 entries and pc_range at least 3; got {voxel_size}, {pc_range}")
+  size = jnp.asarray(voxel_size, jnp.float32)
+  lo = voxels.coords[:, jnp.array([3, 2, 1])].astype(jnp.float32) * size + jnp.asarray(pc_range[:3], jnp.float32)
+  boxes = gt_boxes[..., :7].astype(jnp.float32)
   batch = voxels.coords[:, 0]
   inside = jnp.zeros(voxels.mask.shape, bool)
   for b in range(voxels.batch_size):   # static, small: one (N, M) test per sample
-    inside = inside | (points_in_any_box(centres, gt_boxes[b, :, :7], gt_mask[b]) & (batch == b))
+    hit = jnp.any(cells_overlap_boxes(lo, size, boxes[b], gt_mask[b]), axis=1)
+    inside = inside | (hit & (batch == b))
   return inside & voxels.mask
 
 
