@@ -281,6 +281,8 @@ def _distill_config() -> ml_collections.ConfigDict:
   k.box_aware = True                # False: the "naive" all-voxel variant
   k.projector = "mamba"             # mamba | mlp | transformer | conv1x1
   k.feature_source = "final"        # "final" or "block<i>" (output of backbone block i)
+  k.feature_reduce = "sum"          # L_KD^Mamba per voxel: "sum" over channels (the printed equation) or
+                                    #   "mean" over channels (1/C of it, as a PyTorch mse_loss)
   k.head_weights = {"cls": 1.0, "reg": 1.0, "hm": 1.0}
   k.baseline = ml_collections.ConfigDict()   # method-specific knobs (see distill/baselines.py)
   kb = k.baseline

@@ -29,7 +29,7 @@ def _overlaps_np(lo, box):
           and box[2] - box[5] / 2 < lo[2] + VS[2])
 
 
-def naive_kd(t_coords, t_mask, t_feat, s_coords, s_mask, s_feat, boxes, box_mask, box_aware=True):
+def naive_kd(t_coords, t_mask, t_feat, s_coords, s_mask, s_feat, boxes, box_mask, box_aware=True, reduce="sum"):
   """Literal transcription: I_T, I_S as coordinate sets whose cells overlap the union of boxes, mean ||.||^2."""
   def selected(coords, mask):
     out = {}
@@ -47,7 +47,12 @@ def naive_kd(t_coords, t_mask, t_feat, s_coords, s_mask, s_feat, boxes, box_mask
   common = sorted(set(it) & set(is_))
   if not common:
     return 0.0, 0
-  total = sum(float(np.sum((t_feat[it[k]].astype(np.float64) - s_feat[is_[k]]) ** 2)) for k in common)
+  total = 0.0
+  for k in common:
+    per_voxel = 0.0
+    for ch in range(t_feat.shape[1]):
+      per_voxel += (float(t_feat[it[k], ch]) - float(s_feat[is_[k], ch])) ** 2
+    total += per_voxel / (t_feat.shape[1] if reduce == "mean" else 1)
   return total / len(common), len(common)
 
 
@@ -77,19 +82,19 @@ def _boxes(rng, batch=2, m=3):
   return boxes, mask
 
 
-@functools.partial(jax.jit, static_argnames=("box_aware",))
-def _kd(t, s, boxes, bmask, box_aware):
-  return losses.box_aware_feature_kd(t, s, boxes, bmask, VS, PCR, box_aware=box_aware)
+@functools.partial(jax.jit, static_argnames=("box_aware", "reduce"))
+def _kd(t, s, boxes, bmask, box_aware, reduce):
+  return losses.box_aware_feature_kd(t, s, boxes, bmask, VS, PCR, box_aware=box_aware, reduce=reduce)
 
 
-def _run(t, s, boxes, bmask, box_aware=True):
-  loss, n = _kd(_voxels(*t), _voxels(*s), jnp.asarray(boxes), jnp.asarray(bmask), box_aware)
+def _run(t, s, boxes, bmask, box_aware=True, reduce="sum"):
+  loss, n = _kd(_voxels(*t), _voxels(*s), jnp.asarray(boxes), jnp.asarray(bmask), box_aware, reduce)
   return float(loss), int(n)
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), box_aware=st.booleans())
-def test_matches_naive_random(seed, box_aware):
+@given(seed=st.integers(0, 10_000), box_aware=st.booleans(), reduce=st.sampled_from(["sum", "mean"]))
+def test_matches_naive_random(seed, box_aware, reduce):
   rng = np.random.default_rng(seed)
   t = _random_set(rng, 60, 4)
   # Student shares part of the teacher coords (like diffusion producing different sets) + its own.
@@ -103,8 +108,8 @@ def test_matches_naive_random(seed, box_aware):
   perm = rng.permutation(len(s_coords))
   s = (s_coords[perm], s_mask[perm], s_feat[perm])
   boxes, bmask = _boxes(rng)
-  got = _run(t, s, boxes, bmask, box_aware)
-  ref = naive_kd(*t, *s, boxes, bmask, box_aware)
+  got = _run(t, s, boxes, bmask, box_aware, reduce)
+  ref = naive_kd(*t, *s, boxes, bmask, box_aware, reduce)
   assert got[1] == ref[1]
   np.testing.assert_allclose(got[0], ref[0], rtol=1e-5, atol=1e-6)
 
@@ -169,6 +174,31 @@ def test_gradient_only_to_student():
                                                  box_aware=False)[0]
   gt, gs = jax.grad(f, argnums=(0, 1))(jnp.asarray(t[2]), jnp.asarray(t[2]) + 1.0)
   assert float(jnp.abs(gt).sum()) == 0.0 and float(jnp.abs(gs).sum()) > 0.0
+
+
+@pytest.mark.parametrize("box_aware", [True, False])
+def test_feature_reduce_sum_and_mean(box_aware):
+  rng = np.random.default_rng(7)
+  t = _random_set(rng, 60, 5)
+  s = (t[0], t[1], t[2] + rng.normal(size=t[2].shape).astype(np.float32))
+  boxes, bmask = _boxes(rng)
+  got = {r: _run(t, s, boxes, bmask, box_aware, r) for r in ("sum", "mean")}
+  for r in ("sum", "mean"):
+    ref = naive_kd(*t, *s, boxes, bmask, box_aware, r)
+    assert got[r][1] == ref[1] > 0
+    np.testing.assert_allclose(got[r][0], ref[0], rtol=1e-5)
+  np.testing.assert_allclose(got["mean"][0] * 5, got["sum"][0], rtol=1e-5)   # C = 5 channels
+  with pytest.raises(ValueError, match="reduce"):
+    _run(t, s, boxes, bmask, box_aware, "max")
+
+
+def test_feature_reduce_from_config():
+  from mambakd_jax.config import make_config
+  from mambakd_jax.distill.step import DistillSpec
+  cfg = make_config("tiny")
+  assert cfg.distill.feature_reduce == "sum" and DistillSpec.from_config(cfg).feature_reduce == "sum"
+  cfg.distill.feature_reduce = "mean"
+  assert DistillSpec.from_config(cfg).feature_reduce == "mean"
 
 
 def test_bad_inputs():

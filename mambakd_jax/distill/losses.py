@@ -8,6 +8,7 @@ where I_common = I_T ∩ I_S are the voxel coordinates that are valid in both th
 (projected) student voxel sets and, when box-aware, whose cells overlap the union of the sample's GT
 boxes (`voxels_in_boxes`). Voxels are matched by coordinates (batch, z, y, x), not by row: the two
 sets can differ because voxel diffusion generates different voxels. The loss is 0 (not NaN) when I_common is empty.
+`config.distill.feature_reduce = "mean"` divides it by the channel count C as well (see `box_aware_feature_kd`).
 
 Head KD (L_KD^head = w_cls L_cls + w_reg L_reg + w_hm L_hm, weights `config.distill.head_weights`):
   * hm: mean squared difference of the sigmoid heatmaps (dense, every cell and class);
@@ -135,8 +136,13 @@ def match_voxels(teacher_coords: jax.Array, teacher_sel: jax.Array, student_coor
 
 def box_aware_feature_kd(teacher: SparseVoxels, student_projected: SparseVoxels, gt_boxes: jax.Array,
                          gt_mask: jax.Array, voxel_size: Sequence[float], pc_range: Sequence[float],
-                         box_aware: bool = True) -> Tuple[jax.Array, jax.Array]:
-  """L_KD^Mamba (the paper's equation) and |I_common|.
+                         box_aware: bool = True, reduce: str = "sum") -> Tuple[jax.Array, jax.Array]:
+  """L_KD^Mamba and |I_common|.
+
+  reduce (`config.distill.feature_reduce`): "sum" = sum of the squared differences over the C channels,
+  divided by |I_common|, i.e. the squared L2 norm of the equation printed in the paper (§III-D);
+  "mean" = also divided by C (the mean over voxels and channels, as `torch.nn.functional.mse_loss`
+  over the selected voxels), C times smaller. "sum" is the default for now.
 
   Args:
     teacher: teacher voxels (Nt, C_T) of the distilled backbone level (no gradient flows into it).
@@ -144,9 +150,12 @@ def box_aware_feature_kd(teacher: SparseVoxels, student_projected: SparseVoxels,
     gt_boxes: (B, M, 7+) GT boxes; gt_mask: (B, M).
     voxel_size: (x, y, z) metric size of one voxel at this level; pc_range: 6 floats.
     box_aware: False = all common valid voxels (the "naive" variant).
+    reduce: "sum" | "mean" over channels (see above).
   Returns:
     (loss () float32, num_common () int32).
   """
+  if reduce not in ("sum", "mean"):
+    raise ValueError(f"feature reduce must be 'sum' or 'mean', got {reduce!r}")
   if teacher.num_channels != student_projected.num_channels:
     raise ValueError(f"projected student width {student_projected.num_channels} != teacher width "
                      f"{teacher.num_channels}; project the student features with phi first")
@@ -164,6 +173,8 @@ def box_aware_feature_kd(teacher: SparseVoxels, student_projected: SparseVoxels,
   ft = jax.lax.stop_gradient(teacher.features)[idx].astype(jnp.float32)
   fs = student_projected.features.astype(jnp.float32)
   sq = jnp.sum(jnp.square(ft - fs), axis=-1)
+  if reduce == "mean":
+    sq = sq / ft.shape[-1]
   count = jnp.sum(matched.astype(jnp.int32))
   loss = jnp.sum(jnp.where(matched, sq, 0.0)) / jnp.maximum(count, 1).astype(jnp.float32)
   return loss, count

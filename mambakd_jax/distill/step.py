@@ -29,6 +29,7 @@ class DistillSpec:
   beta: float = 0.5
   box_aware: bool = True
   feature_source: str = "final"
+  feature_reduce: str = "sum"
   head_weights: Tuple[Tuple[str, float], ...] = (("cls", 1.0), ("reg", 1.0), ("hm", 1.0))
   voxel_size: Tuple[float, float, float] = (0.4, 0.4, 0.25)
   point_cloud_range: Tuple[float, ...] = (-25.6, -25.6, -3.0, 25.6, 25.6, 1.0)
@@ -40,7 +41,7 @@ class DistillSpec:
   def from_config(cls, config) -> "DistillSpec":
     k = config.distill
     return cls(alpha=float(k.alpha), beta=float(k.beta), box_aware=bool(k.box_aware),
-               feature_source=str(k.feature_source),
+               feature_source=str(k.feature_source), feature_reduce=str(k.get("feature_reduce", "sum")),
                head_weights=tuple(sorted((str(a), float(b)) for a, b in dict(k.head_weights).items())),
                voxel_size=tuple(float(v) for v in config.data.voxel_size),
                point_cloud_range=tuple(float(v) for v in config.data.point_cloud_range),
@@ -77,7 +78,7 @@ def kd_losses(spec: DistillSpec, projector, projector_params, teacher_out: Detec
   proj = projector.apply({"params": projector_params}, s_vox, train, rngs=rngs)
   vsize = kdl.level_voxel_size(spec.voxel_size, spec.base_shape(), t_vox.spatial_shape)
   feat, n_common = kdl.box_aware_feature_kd(t_vox, proj, batch["gt_boxes"], batch["gt_mask"], vsize,
-                                            spec.point_cloud_range, spec.box_aware)
+                                            spec.point_cloud_range, spec.box_aware, spec.feature_reduce)
   th, sh = teacher_out.head, student_out.head
   hm = kdl.heatmap_kd(th.heatmap, sh.heatmap)
   if spec.head_type == "center" and getattr(th, "dense_boxes", None) is not None:
