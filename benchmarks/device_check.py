@@ -17,9 +17,9 @@ section, so a run killed from outside still leaves the finished ones. Sections, 
   subm          subm_conv3d "gather" and "pairs" at ~20k voxels, C=64, fwd and fwd+bwd.
   infer_student_h / infer_teacher
                 nuScenes-geometry inference (the real frame stacked to 10 sweeps), batch 1.
-  steps         demo-scale teacher / student train steps and the KD step (ms per step).
   tests         the accelerator-relevant tests (scan, scan_pallas, sparse, Mamba block, a
-                detector / KD step) through pytest.
+                detector / KD step) through pytest (run after "scan", before the rest).
+  steps         demo-scale teacher / student train steps and the KD step (ms per step).
 
 Times are best-of after a warm-up (compile) run, with jax.block_until_ready.
 """
@@ -38,9 +38,9 @@ import traceback
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-# (name, time cap in seconds on the full run)
-SECTIONS = (("env", 60), ("pallas", 90), ("scan", 150), ("subm", 60), ("infer_student_h", 90),
-            ("infer_teacher", 120), ("steps", 150), ("tests", 150))
+# (name, time cap in seconds on the full run; x3 with --tiny, where CPU compiles are slow)
+SECTIONS = (("env", 30), ("pallas", 60), ("scan", 100), ("tests", 120), ("subm", 40),
+            ("infer_student_h", 60), ("infer_teacher", 90), ("steps", 90))
 TESTS = ("tests/test_scan.py", "tests/test_scan_pallas.py", "tests/test_sparse.py",
          "tests/test_mamba.py",
          "tests/test_detector.py::test_tiny_teacher_output_structure",
@@ -291,7 +291,7 @@ def section_steps(tiny):
   return out
 
 
-def section_tests(tiny, timeout_s=140):
+def section_tests(tiny, timeout_s=115):
   targets = ["tests/test_scan_pallas.py::test_default_tiling"] if tiny else list(TESTS)
   cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider", *targets]
   t = time.perf_counter()
@@ -349,7 +349,7 @@ def main(argv=None):
     if left < 10:
       report["sections"][name] = {"ok": False, "error": "skipped: global budget spent"}
       continue
-    timeout = min(caps[name] + (20 if name == "tests" else 0), left)
+    timeout = min(caps[name] * (3 if args.tiny else 1) + (20 if name == "tests" else 0), left)
     result = os.path.join(os.path.dirname(os.path.abspath(args.out)), f".device_check_{name}.json")
     if os.path.exists(result):
       os.remove(result)
