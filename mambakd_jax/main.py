@@ -12,7 +12,12 @@ Flags:
   --workdir   output directory (default ./workdir/<config.name>); re-running resumes.
   --mode      run (default) | params | complexity | train | distill | eval | predict | export.
   --points    a point-cloud file (.pcd.bin, .bin, .npy, .csv) for predict / complexity.
-Every mode prints its machine-readable result as one JSON line on stdout (logs go to stderr).
+  --allow_changed_run  resume checkpoints written with other model / data / schedule settings (by
+              default such a resume stops and names what differs).
+List-valued keys take a Python literal: --config.data.voxel_size='[0.2, 0.2, 0.5]'.
+Every mode prints its machine-readable result as one JSON line on stdout (logs go to stderr). Errors
+in the inputs (flags, config keys, files, checkpoints) print one line `error: ...` on stderr and exit
+with status 2; MAMBAKD_TRACEBACK=1 shows the traceback instead.
 Environment: MAMBAKD_XLA_CACHE (persistent compilation cache dir, "" = off), MAMBAKD_NO_PROGRESS=1
 (no progress bars).
 
@@ -24,11 +29,13 @@ else <workdir>/student_kd, <workdir>/train, <workdir>/student (the first that ex
 
 from __future__ import annotations
 
+import ast
 import json
 import os
 import sys
+import tempfile
 import warnings
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 from absl import app, flags
 from absl import logging as absl_logging
@@ -43,6 +50,98 @@ _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (configs/
 _WORKDIR = flags.DEFINE_string("workdir", None, "Working directory (default ./workdir/<config name>).")
 _MODE = flags.DEFINE_enum("mode", "run", MODES, "What to do.")
 _POINTS = flags.DEFINE_string("points", None, "Point-cloud file for --mode predict / complexity.")
+_ALLOW_CHANGED = flags.DEFINE_bool("allow_changed_run", False,
+                                   "Resume checkpoints written with other model / data / schedule settings.")
+# The input errors main reports as one line (a traceback with MAMBAKD_TRACEBACK=1).
+_USER_ERRORS = (ValueError, OSError, FloatingPointError)
+_HINT = "(python -m mambakd_jax.main --helpshort lists the flags)"
+
+
+def _fail(msg: str) -> None:
+  print(f"error: {' '.join(str(msg).split())}", file=sys.stderr, flush=True)
+  sys.exit(2)
+
+
+def _config_path(argv: List[str]) -> Optional[str]:
+  for i, a in enumerate(argv):
+    if a == "--config" and i + 1 < len(argv):
+      return argv[i + 1]
+    if a.startswith("--config="):
+      return a[len("--config="):]
+  return None
+
+
+def _split_list_overrides(argv: List[str]) -> Tuple[List[str], List[Tuple[str, Any]]]:
+  """Takes `--config.a.b=[...]` / `=(...)` overrides out of argv (ml_collections cannot override
+  list-valued fields); `main` applies them once the config is loaded."""
+  rest, lists = [], []
+  for a in argv:
+    if a.startswith("--config.") and "=" in a:
+      key, val = a[len("--config."):].split("=", 1)
+      v = val.strip()
+      if v[:1] in "[(" and v[-1:] in "])":
+        try:
+          lists.append((key, ast.literal_eval(v)))
+          continue
+        except (ValueError, SyntaxError):
+          _fail(f"--config.{key}: cannot parse {val!r} as a list {_HINT}")
+    rest.append(a)
+  return rest, lists
+
+
+_LIST_OVERRIDES: List[Tuple[str, Any]] = []
+
+
+def _unquote(e: Exception) -> str:
+  """ml_collections wraps a KeyError's repr (quotes, escaped newline) in its AttributeError."""
+  msg = str(e.args[0]) if e.args else str(e)
+  for _ in range(2):
+    try:
+      v = ast.literal_eval(msg)
+    except (ValueError, SyntaxError):
+      break
+    if not isinstance(v, str):
+      break
+    msg = v
+  return msg
+
+
+def parse_flags(argv: List[str]) -> List[str]:
+  """absl's flag parsing with one-line errors for a missing config file or an unknown config key."""
+  path = _config_path(argv)
+  if path is not None and not os.path.isfile(path.split(":", 1)[0]):
+    _fail(f"config file {path.split(':', 1)[0]} not found {_HINT}")
+  argv, lists = _split_list_overrides(argv)
+  _LIST_OVERRIDES[:] = lists
+  sys.argv = list(argv)   # config_flags picks the override flags to define from sys.argv
+  try:
+    return flags.FLAGS(argv)
+  except flags.Error as e:
+    _fail(f"{e} {_HINT}")
+  except (AttributeError, KeyError) as e:   # ml_collections: an unknown key, with "Did you mean"
+    msg = _unquote(e)
+    key = msg.split("'")[1] if msg.count("'") >= 2 else ""
+    flag = next((a.split("=", 1)[0] for a in argv if a.startswith("--config.") and key
+                 and a.split("=", 1)[0].endswith("." + key)), None)
+    _fail(f"unknown config key{' ' + flag if flag else ''}: {msg} {_HINT}")
+  except OSError as e:
+    _fail(f"cannot load the config: {e} {_HINT}")
+  return argv
+
+
+def _apply_list_overrides(config, overrides: List[Tuple[str, Any]]) -> None:
+  for key, value in overrides:
+    node, parts = config, key.split(".")
+    try:
+      for p in parts[:-1]:
+        node = getattr(node, p)
+      old = getattr(node, parts[-1])
+    except AttributeError as e:
+      msg = _unquote(e)
+      _fail(f"unknown config key --config.{key}: {msg} {_HINT}")
+    if not isinstance(old, (list, tuple)):
+      _fail(f"--config.{key} is {type(old).__name__}, not a list {_HINT}")
+    setattr(node, parts[-1], type(old)(value))
 
 
 def _emit(result: Dict[str, Any]) -> None:
@@ -70,14 +169,28 @@ def _model_dir(workdir: str) -> Optional[str]:
   return None
 
 
+def _same_model(config, d: str) -> bool:
+  """True when `<d>/config.json` records the model section of `config`."""
+  try:
+    with open(os.path.join(d, "config.json")) as f:
+      saved = json.load(f).get("model")
+  except (OSError, ValueError, AttributeError):
+    return False
+  return saved == json.loads(config.model.to_json_best_effort())
+
+
 def _load_variables(config, workdir: str, allow_fresh: bool) -> Tuple[Dict[str, Any], Optional[str], int]:
   import jax
-  from mambakd_jax import pipeline
   from mambakd_jax.bench.complexity import frame_batch
   from mambakd_jax.train import loop
+  from mambakd_jax.train.checkpoint import restore_variables
   d = _model_dir(workdir)
   if d is not None:
-    step, variables = pipeline.restore_variables(d)
+    expected = None
+    if not _same_model(config, d):   # another model section: compare the arrays' shapes first
+      fns = loop.detector_fns(config)
+      expected = jax.eval_shape(fns.init, jax.random.PRNGKey(0), frame_batch(config, None))
+    step, variables = restore_variables(d, expected=expected, expected_name=str(config.name))
     return variables, d, step
   if not allow_fresh:
     raise ValueError(f"no checkpoint under {workdir} (looked in ., student_kd/, train/, student/); "
@@ -94,9 +207,30 @@ def mode_params(config) -> Dict[str, Any]:
           "params_m": round(total / 1e6, 4), "by_module": {k: int(v) for k, v in by_module.items()}}
 
 
+def read_points(config, path: str):
+  """The point file, validated (it must hold points); warns when no point lies inside the range."""
+  import numpy as np
+  from mambakd_jax.data import io as pio
+  pts = pio.load_points(path, allow_empty=False)
+  r = np.asarray(config.data.point_cloud_range, np.float32)
+  inside = np.all((pts[:, :3] >= r[:3]) & (pts[:, :3] < r[3:]), axis=1)
+  if not inside.any():
+    warnings.warn(f"{path}: none of its {len(pts)} points lies inside the point-cloud range "
+                  f"{[float(x) for x in r]} (config.data.point_cloud_range); expect no detections")
+  return pts
+
+
+def _output_file(workdir: str, name: str) -> Tuple[str, str]:
+  """(final path, temporary path) in `workdir`, checking it is writable before any compute."""
+  os.makedirs(workdir, exist_ok=True)
+  fd, tmp = tempfile.mkstemp(dir=workdir, prefix=f".{name}.", suffix=".tmp")
+  os.close(fd)
+  return os.path.join(workdir, name), tmp
+
+
 def mode_complexity(config, points_path: Optional[str]) -> Dict[str, Any]:
-  from mambakd_jax.bench.complexity import load_points, measure_complexity
-  pts = load_points(points_path) if points_path else None
+  from mambakd_jax.bench.complexity import measure_complexity
+  pts = read_points(config, points_path) if points_path else None
   r = measure_complexity(config, pts, runs=int(config.eval.latency_runs), warmup=int(config.eval.latency_warmup))
   return {"mode": "complexity", "config": config.name, **r}
 
@@ -138,12 +272,31 @@ def mode_eval(config, workdir: str) -> Dict[str, Any]:
 def mode_predict(config, workdir: str, points_path: Optional[str]) -> Dict[str, Any]:
   import jax
   import numpy as np
-  from mambakd_jax.bench.complexity import frame_batch, load_points
+  from mambakd_jax.bench.complexity import frame_batch
   from mambakd_jax.train import loop
   if not points_path:
     raise ValueError("--mode predict needs --points FILE (.pcd.bin, .bin, .npy or .csv)")
+  # Everything that can fail on the inputs is checked before the model is loaded or compiled.
+  pts = read_points(config, points_path)
+  base = os.path.basename(points_path)
+  for suf in (".pcd.bin", ".bin", ".npy", ".csv"):
+    if base.endswith(suf):
+      base = base[:-len(suf)]
+      break
+  out, tmp = _output_file(workdir, f"predictions_{base}.json")
+  try:
+    return _predict(config, workdir, points_path, pts, out, tmp)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
+def _predict(config, workdir: str, points_path: str, pts, out: str, tmp: str) -> Dict[str, Any]:
+  import jax
+  import numpy as np
+  from mambakd_jax.bench.complexity import frame_batch
+  from mambakd_jax.train import loop
   variables, d, step = _load_variables(config, workdir, allow_fresh=True)
-  pts = load_points(points_path)
   batch = frame_batch(config, pts)
   fns = loop.detector_fns(config)
   det = jax.device_get(jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))(variables, batch))
@@ -156,16 +309,10 @@ def mode_predict(config, workdir: str, points_path: Optional[str]) -> Dict[str, 
     boxes.append({"center": b[:3].tolist(), "size": b[3:6].tolist(), "yaw": float(b[6]),
                   "velocity": b[7:9].tolist(), "label": int(lab), "class_name": names[int(lab)],
                   "score": float(s)})
-  os.makedirs(workdir, exist_ok=True)
-  base = os.path.basename(points_path)
-  for suf in (".pcd.bin", ".bin", ".npy", ".csv"):
-    if base.endswith(suf):
-      base = base[:-len(suf)]
-      break
-  out = os.path.join(workdir, f"predictions_{base}.json")
-  with open(out, "w") as f:
+  with open(tmp, "w") as f:
     json.dump({"points": os.path.abspath(points_path), "checkpoint_dir": d, "step": step,
                "num_points": int(len(pts)), "detections": boxes}, f, indent=2)
+  os.replace(tmp, out)
   return {"mode": "predict", "config": config.name, "points": points_path, "output": out,
           "checkpoint_dir": d, "fresh_weights": d is None, "num_detections": len(boxes)}
 
@@ -180,18 +327,34 @@ def mode_export(config, workdir: str) -> Dict[str, Any]:
 
 def main(argv) -> None:
   if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    _fail(f"unexpected arguments {argv[1:]} {_HINT}")
   absl_logging.set_verbosity(absl_logging.WARNING)   # orbax logs every save at INFO
-  config = _CONFIG.value
+  try:
+    config = _CONFIG.value
+  except OSError as e:
+    _fail(f"cannot load the config: {e} {_HINT}")
   if config is None:
-    raise app.UsageError("--config is required, e.g. --config configs/student_h.py")
+    _fail(f"--config is required, e.g. --config configs/student_h.py {_HINT}")
+  _apply_list_overrides(config, _LIST_OVERRIDES)
   from mambakd_jax.config import check_pruning
   try:
     check_pruning(config)
   except ValueError as e:
-    raise app.UsageError(str(e)) from e
+    _fail(f"{e} {_HINT}")
+  if _ALLOW_CHANGED.value:
+    from mambakd_jax.train.loop import ALLOW_CHANGED_RUN_ENV
+    os.environ[ALLOW_CHANGED_RUN_ENV] = "1"
   workdir = os.path.abspath(_WORKDIR.value or os.path.join("workdir", str(config.name)))
-  mode = _MODE.value
+  if os.environ.get("MAMBAKD_TRACEBACK", "") not in ("", "0"):
+    _run(config, workdir, _MODE.value)
+    return
+  try:
+    _run(config, workdir, _MODE.value)
+  except _USER_ERRORS as e:
+    _fail(f"{e}")
+
+
+def _run(config, workdir: str, mode: str) -> None:
   enable_compilation_cache()
   if mode == "params":
     result = mode_params(config)
@@ -214,4 +377,4 @@ def main(argv) -> None:
 
 
 if __name__ == "__main__":
-  app.run(main)
+  app.run(main, flags_parser=parse_flags)

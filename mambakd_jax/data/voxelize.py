@@ -125,6 +125,12 @@ def voxelize(points: np.ndarray, point_cloud_range: Sequence[float], voxel_size:
     raise ValueError(f"max_voxels must be a positive int, got {max_voxels!r}")
   max_voxels = int(max_voxels)
   gx, gy, gz = grid_size(point_cloud_range, voxel_size)
+  # The voxel index is computed in float32 (exact below 2**24) and keyed as one int64.
+  if max(gx, gy, gz) > 1 << 24:
+    raise ValueError(f"grid {gx} x {gy} x {gz} has an axis over 2**24 voxels: float32 voxel indices "
+                     "are not exact; use a larger voxel_size or a smaller point_cloud_range")
+  if gx * gy * gz >= np.iinfo(np.int64).max:
+    raise ValueError(f"grid of {gx * gy * gz} cells overflows int64 keys")
   pts = np.asarray(points, dtype=np.float32)
   num_p, num_f = pts.shape
 

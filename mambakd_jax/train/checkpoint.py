@@ -106,19 +106,22 @@ def shape_table(tree: Any) -> Dict[str, Tuple[Tuple[int, ...], str]]:
 
 
 def structure_differences(expected: Mapping[str, Tuple], found: Mapping[str, Tuple], limit: int = 3) -> List[str]:
-  """Human-readable differences between two `shape_table`s (at most `limit`, plus a count)."""
-  diffs = []
+  """Human-readable differences between two `shape_table`s: other shapes first, then missing / extra
+  arrays (at most `limit` named, plus a count)."""
+  shape, missing, extra = [], [], []
   for p in sorted(set(expected) | set(found)):
     if p not in found:
-      diffs.append(f"{p} missing from the checkpoint")
+      missing.append(f"{p} missing from the checkpoint")
     elif p not in expected:
-      diffs.append(f"{p} not in this model")
+      extra.append(f"{p} not in this model")
     elif expected[p] != found[p]:
-      diffs.append(f"{p} is {found[p][1]}{list(found[p][0])} in the checkpoint, {expected[p][1]}"
+      shape.append(f"{p} is {found[p][1]}{list(found[p][0])} in the checkpoint, {expected[p][1]}"
                    f"{list(expected[p][0])} here")
-  if len(diffs) > limit:
-    diffs = diffs[:limit] + [f"{len(diffs) - limit} more"]
-  return diffs
+  diffs = shape + missing + extra
+  if not diffs:
+    return []
+  head = f"{len(diffs)} arrays differ ({len(shape)} in shape / dtype, {len(missing)} missing, {len(extra)} extra)"
+  return [head + ", e.g. " + diffs[0]] + diffs[1:limit]
 
 
 def _local_sharding() -> jax.sharding.Sharding:
@@ -272,8 +275,9 @@ class Checkpointer:
       except Exception as e:  # orbax raises ValueError / KeyError / OSError depending on the damage.
         moved = self._set_aside(step)
         where = f"moved to {os.path.basename(moved)}" if moved else "left in place"
+        detail = " ".join(str(e).split())[:300]
         msg = (f"checkpoint step {step} in {self.directory} failed to restore ({type(e).__name__}: "
-               f"{str(e)[:300]}); {where}, falling back to the previous one")
+               f"{detail}); {where}, falling back to the previous one")
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
         log.warning(msg)
         errors.append(f"{step}: {type(e).__name__}")

@@ -6,15 +6,28 @@ sample order is `np.random.default_rng([seed, epoch]).permutation(n)` and augmen
 therefore the next step index (plus the seed and epoch length, which are checked on restore). The model
 RNG lives in the train state and is split once per step. A run killed at any point and resumed ends
 with the same parameters as an uninterrupted one.
+
+A resume refuses a changed run: each checkpoint records `total_steps` and the config sections that
+shape the run (`run_signature`: model, data, the schedule keys of train, and distill for distillation,
+read from `<workdir>/config.json` unless given). When they differ from this run's, `run_loop` raises
+`RunChangedError` naming the keys, unless `allow_changed_run` (or MAMBAKD_ALLOW_CHANGED_RUN=1, the
+CLI's --allow_changed_run) asks to continue with the new settings.
+
+Input truncations (samples over max_points / max_boxes / max_voxels, counted by the dataset's `stats`)
+are reported per epoch: a warning and `data/<counter>` keys in the epoch record of metrics.jsonl.
 """
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures as cf
 import dataclasses
+import hashlib
+import json
 import math
 import os
 import time
+import warnings
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import jax
@@ -153,6 +166,82 @@ class StepSampler:
     self.next_step = int(st["next_step"])
 
 
+# Keys that do not change what a run computes (bookkeeping, parallelism, paths).
+_NOT_RUN_SHAPING = frozenset({
+    "train.ckpt_every_steps", "train.keep_checkpoints", "train.log_every_steps", "train.eval_every_epochs",
+    "train.max_nonfinite_in_row", "train.mesh_axes", "data.root", "data.num_workers", "data.synthetic.workers"})
+ALLOW_CHANGED_RUN_ENV = "MAMBAKD_ALLOW_CHANGED_RUN"
+
+_TRUNCATIONS = {
+    "points_subsampled": ("P", "max_points", "more points than max_points={} (subsampled)"),
+    "boxes_truncated": ("M", "max_boxes", "more GT boxes than max_boxes={} (the extra boxes dropped)"),
+    "voxel_capacity_drops": ("V", "max_voxels", "more voxels than max_voxels={} (their points dropped)"),
+}
+
+
+class RunChangedError(ValueError):
+  """A resume whose schedule, model or data settings differ from the checkpoints' run."""
+
+
+def _flatten(d: Mapping[str, Any], prefix: str) -> Dict[str, Any]:
+  out = {}
+  for k, v in d.items():
+    key = f"{prefix}.{k}"
+    if isinstance(v, Mapping):
+      out.update(_flatten(v, key))
+    elif key not in _NOT_RUN_SHAPING:
+      out[key] = v
+  return out
+
+
+def run_signature(config: Any, sections: Sequence[str] = ("model", "data", "train")) -> Optional[Dict[str, Any]]:
+  """The config values that shape a run: {"sha256": {section: hex}, "values": {"section.key": value}}.
+
+  `config`: a ConfigDict or its JSON dict (config.json). None when `config` is None.
+  """
+  if config is None:
+    return None
+  if hasattr(config, "to_json_best_effort"):
+    config = json.loads(config.to_json_best_effort())
+  values, digests = {}, {}
+  for sec in sections:
+    if sec not in config:
+      continue
+    flat = _flatten(config[sec], sec)
+    values.update(flat)
+    digests[sec] = hashlib.sha256(json.dumps(flat, sort_keys=True).encode()).hexdigest()
+  return {"sha256": digests, "values": values}
+
+
+def _workdir_config(workdir: str) -> Optional[Dict[str, Any]]:
+  path = os.path.join(workdir, "config.json")
+  if not os.path.isfile(path):
+    return None
+  with open(path) as f:
+    return json.load(f)
+
+
+def run_changes(meta: Mapping[str, Any], total_steps: int, signature: Optional[Mapping[str, Any]],
+                limit: int = 6) -> List[str]:
+  """What differs between a checkpoint's run (its meta) and this one, as "key old -> new" items."""
+  diffs = []
+  if "total_steps" in meta and int(meta["total_steps"]) != int(total_steps):
+    diffs.append(f"total_steps {meta['total_steps']} -> {total_steps}")
+  old = meta.get("run")
+  if old and signature:
+    changed = [s for s in signature["sha256"] if s in old.get("sha256", {})
+               and old["sha256"][s] != signature["sha256"][s]]
+    ov, nv = old.get("values", {}), signature["values"]
+    keys = [k for k in sorted(set(ov) | set(nv))
+            if k.split(".")[0] in changed and ov.get(k, "<unset>") != nv.get(k, "<unset>")]
+    diffs += [f"{k} {ov.get(k, '<unset>')} -> {nv.get(k, '<unset>')}" for k in keys]
+    if changed and not keys:
+      diffs.append(f"config sections {changed} changed")
+  if len(diffs) > limit:
+    diffs = diffs[:limit] + [f"and {len(diffs) - limit} more"]
+  return diffs
+
+
 @dataclasses.dataclass
 class LoopResult:
   state: Any
@@ -165,7 +254,8 @@ class LoopResult:
 def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn: Callable, sampler: StepSampler,
              total_steps: int, mesh=None, step_args: Sequence[Any] = (), eval_fn: Optional[Callable] = None,
              desc: str = "train", stop_after: Optional[int] = None, progress: bool = True,
-             make_state: Optional[Callable[[], TrainState]] = None) -> LoopResult:
+             make_state: Optional[Callable[[], TrainState]] = None, run_config: Any = None,
+             allow_changed_run: Optional[bool] = None) -> LoopResult:
   """Runs (or resumes) training to `total_steps`.
 
   Args:
@@ -176,8 +266,13 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
     sampler: the StepSampler (its position is checkpointed).
     eval_fn: `state -> {"mAP": ..., "NDS": ...}` called every `eval_every_epochs` epochs and at the end.
     stop_after: stop after this many steps in this call (tests), checkpointing as usual.
+    run_config: the run's full config (ConfigDict or dict) for the resume check; default
+      `<workdir>/config.json` when it exists (written by the pipeline stages before the loop).
+    allow_changed_run: resume even when the checkpoints come from a run with other settings (default:
+      the MAMBAKD_ALLOW_CHANGED_RUN environment variable).
   Raises:
     FloatingPointError after `max_nonfinite_in_row` consecutive non-finite steps.
+    RunChangedError when resuming checkpoints of a run with other settings (see module docstring).
   """
   t = train_config
   os.makedirs(workdir, exist_ok=True)
@@ -190,15 +285,44 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
   history: List[Dict[str, float]] = []
   resumed = None
   restored = None
+  peek = None
+  if run_config is None:
+    run_config = _workdir_config(workdir)
+  sections = ("model", "data", "train") + (("distill",) if desc == "distill" else ())
+  signature = run_signature(run_config, sections)
+  if allow_changed_run is None:
+    allow_changed_run = os.environ.get(ALLOW_CHANGED_RUN_ENV, "") not in ("", "0")
+
+  def check_same_run(step: int, meta: Mapping[str, Any]) -> None:
+    diffs = run_changes(meta, total_steps, signature)
+    if not diffs:
+      return
+    what = (f"{desc}: the checkpoints in {ckpt.directory} (step {step}) come from a run with other "
+            f"settings: {'; '.join(diffs)}")
+    if not allow_changed_run:
+      ckpt.close()
+      raise RunChangedError(f"{what}. Use another --workdir, or pass --allow_changed_run to continue "
+                            "with the new settings")
+    warnings.warn(f"{what}; continuing with the new settings (allow_changed_run)", RuntimeWarning)
+
   if ckpt.all_steps():
-    template = state if state is not None else jax.eval_shape(make_state)
+    peek = ckpt.newest_meta()
+    if peek is not None:
+      check_same_run(*peek)
+    if state is not None:
+      template = state
+    else:   # restore straight into this run's replicated sharding, whatever wrote the checkpoint
+      rep = sharding.replicated(mesh)
+      template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+                              jax.eval_shape(make_state))
     try:
       restored = ckpt.restore(template)
-    except RuntimeError as e:   # every checkpoint is damaged: start over, loudly
-      import warnings
+    except RuntimeError as e:   # every checkpoint is damaged (and moved aside): start over, loudly
       warnings.warn(f"{e}; training {desc} from scratch")
   if restored is not None:
     resumed, state, meta = restored
+    if peek is None or peek[0] != resumed:
+      check_same_run(resumed, meta)
     sampler.set_state(meta["data_iter"])
     history = list(meta.get("history", []))
   elif state is None:
@@ -220,16 +344,30 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
 
   def meta_for(next_step: int) -> Dict[str, Any]:
     sampler.next_step = next_step
-    return {"data_iter": sampler.get_state(), "epoch": next_step // spe, "history": history,
-            "total_steps": total_steps}
+    m = {"data_iter": sampler.get_state(), "epoch": next_step // spe, "history": history,
+         "total_steps": total_steps}
+    if signature is not None:
+      m["run"] = signature
+    return m
 
+  ds_stats = getattr(sampler.dataset, "stats", None)
+
+  def load(s: int):
+    """The batch of step `s` and the dataset's truncation counts it added."""
+    before = dict(ds_stats) if ds_stats is not None else {}
+    epoch, b = sampler.batch(s)
+    after = dict(ds_stats) if ds_stats is not None else {}
+    return epoch, b, {k: v - before.get(k, 0) for k, v in after.items() if v != before.get(k, 0)}
+
+  truncated = collections.Counter()
   # The batch of step s + 1 is loaded on a host thread while step s runs (batches depend on s only).
   pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="batch")
-  pending = pool.submit(sampler.batch, start) if start < total_steps else None
+  pending = pool.submit(load, start) if start < total_steps else None
   try:
     for step in range(start, total_steps):
-      epoch, host_batch = pending.result()
-      pending = pool.submit(sampler.batch, step + 1) if step + 1 < total_steps else None
+      epoch, host_batch, trunc = pending.result()
+      truncated.update(trunc)
+      pending = pool.submit(load, step + 1) if step + 1 < total_steps else None
       batch = sharding.shard_batch(host_batch, mesh)
       state, metrics = step_fn(state, *step_args, batch)
       vals = tlog.scalars(jax.device_get(metrics))
@@ -255,7 +393,11 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
           res = eval_fn(state)
           extra = {k: float(res[k]) for k in ("mAP", "NDS") if k in res}
           history.append(dict(epoch=ep + 1, step=next_step, **extra))
-          tlog.plot_val_curve(history, curve, title=f"{desc}: validation")
+          tmp_curve = curve[:-len(".png")] + ".tmp.png"
+          if tlog.plot_val_curve(history, tmp_curve, title=f"{desc}: validation"):
+            os.replace(tmp_curve, curve)
+        extra.update(_report_truncations(truncated, sampler.dataset, desc, ep + 1))
+        truncated = collections.Counter()
         logger.write_epoch(ep, num_epochs, next_step, acc.means(), time.time() - t_epoch, extra)
         acc = tlog.MeanAccumulator()
         t_epoch = time.time()
@@ -271,6 +413,20 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
     logger.close()
   return LoopResult(state=state, history=history, steps_run=steps_run, resumed_from=resumed,
                     last_metrics=last)
+
+
+def _report_truncations(counts: Mapping[str, int], dataset: Any, desc: str, epoch: int) -> Dict[str, float]:
+  """Warns about the epoch's truncated samples; returns {"data/<counter>": count} for the epoch record."""
+  if not counts:
+    return {}
+  parts = []
+  for k, n in sorted(counts.items()):
+    attr, name, text = _TRUNCATIONS.get(k, (None, k, k + " ({})"))
+    parts.append(f"{n} samples had " + text.format(getattr(dataset, attr, "?") if attr else ""))
+  if jax.process_index() == 0:
+    warnings.warn(f"{desc} epoch {epoch}: " + "; ".join(parts) + " (raise config.data.<limit> to keep them)",
+                  RuntimeWarning)
+  return {f"data/{k}": float(n) for k, n in counts.items()}
 
 
 def create_state(train_config, variables: Mapping[str, Any], total_steps: int, rng: jax.Array,
