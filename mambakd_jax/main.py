@@ -170,7 +170,10 @@ def _model_dir(workdir: str) -> Optional[str]:
 
 
 def _same_model(config, d: str) -> bool:
-  """True when `<d>/config.json` records the model section of `config`."""
+  """True when the `config.json` of stage `d` (or of `d/..` for a checkpoints/ dir) records the model
+  section of `config`."""
+  if os.path.basename(os.path.normpath(d)) == "checkpoints":
+    d = os.path.dirname(os.path.normpath(d))
   try:
     with open(os.path.join(d, "config.json")) as f:
       saved = json.load(f).get("model")
@@ -179,18 +182,26 @@ def _same_model(config, d: str) -> bool:
   return saved == json.loads(config.model.to_json_best_effort())
 
 
-def _load_variables(config, workdir: str, allow_fresh: bool) -> Tuple[Dict[str, Any], Optional[str], int]:
+def _restore_checked(config, d: str) -> Tuple[int, Dict[str, Any]]:
+  """restore_variables(d), first checking that the checkpoint holds the model of `config`."""
   import jax
   from mambakd_jax.bench.complexity import frame_batch
   from mambakd_jax.train import loop
   from mambakd_jax.train.checkpoint import restore_variables
+  expected = None
+  if not _same_model(config, d):   # another model section: compare the arrays' shapes first
+    fns = loop.detector_fns(config)
+    expected = jax.eval_shape(fns.init, jax.random.PRNGKey(0), frame_batch(config, None))
+  return restore_variables(d, expected=expected, expected_name=str(config.name))
+
+
+def _load_variables(config, workdir: str, allow_fresh: bool) -> Tuple[Dict[str, Any], Optional[str], int]:
+  import jax
+  from mambakd_jax.bench.complexity import frame_batch
+  from mambakd_jax.train import loop
   d = _model_dir(workdir)
   if d is not None:
-    expected = None
-    if not _same_model(config, d):   # another model section: compare the arrays' shapes first
-      fns = loop.detector_fns(config)
-      expected = jax.eval_shape(fns.init, jax.random.PRNGKey(0), frame_batch(config, None))
-    step, variables = restore_variables(d, expected=expected, expected_name=str(config.name))
+    step, variables = _restore_checked(config, d)
     return variables, d, step
   if not allow_fresh:
     raise ValueError(f"no checkpoint under {workdir} (looked in ., student_kd/, train/, student/); "
@@ -250,7 +261,7 @@ def mode_distill(config, workdir: str) -> Dict[str, Any]:
   train_ds, val_ds = pipeline.datasets(config, workdir)
   t_cfg = pipeline.teacher_config(config)
   if str(config.teacher.ckpt):
-    _, t_vars = pipeline.restore_variables(str(config.teacher.ckpt))
+    _, t_vars = _restore_checked(t_cfg, str(config.teacher.ckpt))
   else:
     t_vars, _ = pipeline.train_detector(t_cfg, os.path.join(workdir, "teacher"), train_ds, val_ds, desc="teacher")
   d = os.path.join(workdir, "student_kd")

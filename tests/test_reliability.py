@@ -212,6 +212,14 @@ def test_resume_with_a_changed_run_is_refused(run_copy, change, expect):
   assert _files(os.path.join(wd, "checkpoints")) == before      # nothing moved, nothing written
 
 
+def test_run_changes_ignores_keys_of_another_code_version():
+  old = loop.run_signature({"train": {"lr": 0.1}, "data": {"voxel_size": [0.4, 0.4, 0.5]}})
+  new = loop.run_signature({"train": {"lr": 0.1, "new_key": 1}, "data": {"voxel_size": [0.2, 0.2, 0.5]}})
+  assert loop.run_changes({"total_steps": 6, "run": old}, 6, new) == ["data.voxel_size [0.4, 0.4, 0.5] -> "
+                                                                      "[0.2, 0.2, 0.5]"]
+  assert loop.run_changes({"total_steps": 6}, 6, new) == []          # a checkpoint without a signature
+
+
 def test_resume_with_a_changed_run_continues_when_asked(run_copy, monkeypatch):
   wd, _ = run_copy
   monkeypatch.setenv(loop.ALLOW_CHANGED_RUN_ENV, "1")

@@ -223,20 +223,20 @@ def _workdir_config(workdir: str) -> Optional[Dict[str, Any]]:
 
 def run_changes(meta: Mapping[str, Any], total_steps: int, signature: Optional[Mapping[str, Any]],
                 limit: int = 6) -> List[str]:
-  """What differs between a checkpoint's run (its meta) and this one, as "key old -> new" items."""
+  """What differs between a checkpoint's run (its meta) and this one, as "key old -> new" items.
+
+  Sections with equal hashes are equal; otherwise the keys both runs have are compared (a key that
+  only one side has comes from another code version, not from a changed run).
+  """
   diffs = []
   if "total_steps" in meta and int(meta["total_steps"]) != int(total_steps):
     diffs.append(f"total_steps {meta['total_steps']} -> {total_steps}")
   old = meta.get("run")
   if old and signature:
-    changed = [s for s in signature["sha256"] if s in old.get("sha256", {})
-               and old["sha256"][s] != signature["sha256"][s]]
+    changed = {s for s, h in signature["sha256"].items() if old.get("sha256", {}).get(s, h) != h}
     ov, nv = old.get("values", {}), signature["values"]
-    keys = [k for k in sorted(set(ov) | set(nv))
-            if k.split(".")[0] in changed and ov.get(k, "<unset>") != nv.get(k, "<unset>")]
-    diffs += [f"{k} {ov.get(k, '<unset>')} -> {nv.get(k, '<unset>')}" for k in keys]
-    if changed and not keys:
-      diffs.append(f"config sections {changed} changed")
+    diffs += [f"{k} {ov[k]} -> {nv[k]}" for k in sorted(set(ov) & set(nv))
+              if k.split(".")[0] in changed and ov[k] != nv[k]]
   if len(diffs) > limit:
     diffs = diffs[:limit] + [f"and {len(diffs) - limit} more"]
   return diffs
