@@ -359,9 +359,10 @@ def main(argv) -> None:
   if os.environ.get("MAMBAKD_TRACEBACK", "") not in ("", "0"):
     _run(config, workdir, _MODE.value)
     return
+  from mambakd_jax.train.checkpoint import NoRestorableCheckpointError
   try:
     _run(config, workdir, _MODE.value)
-  except _USER_ERRORS as e:
+  except _USER_ERRORS + (NoRestorableCheckpointError,) as e:
     _fail(f"{e}")
 
 

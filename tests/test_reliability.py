@@ -168,6 +168,17 @@ def test_flipped_bytes_fail_the_checksum(run_copy):
   _assert_healed(wd, final, res)
 
 
+def test_arrays_that_decode_but_differ_fail_the_checksum(run_copy):
+  """Step 6's arrays replaced by step 5's (well-formed files, wrong content): the checksum catches it."""
+  wd, final = run_copy
+  ck = os.path.join(wd, "checkpoints")
+  shutil.rmtree(os.path.join(ck, "6", "state"))
+  shutil.copytree(os.path.join(ck, "5", "state"), os.path.join(ck, "6", "state"))
+  with pytest.warns(RuntimeWarning, match=r"step 6 .*checksum mismatch.*moved to 6\.corrupt"):
+    res = _train(wd)
+  _assert_healed(wd, final, res)
+
+
 def test_checksum_mismatch_and_nonfinite_are_treated_as_damage(tmp_path, monkeypatch):
   """Values that decode fine but differ from what was saved (or are non-finite) are not restored."""
   import jax.numpy as jnp

@@ -39,6 +39,10 @@ class CheckpointMismatchError(ValueError):
   """The checkpoint's arrays do not match the target's names / shapes / dtypes (another model)."""
 
 
+class NoRestorableCheckpointError(RuntimeError):
+  """Checkpoints exist but none of them restores (all were moved aside)."""
+
+
 # ------------------------------------------------------------------------------------------ trees
 
 def _key_name(k: Any) -> str:
@@ -259,7 +263,7 @@ class Checkpointer:
 
     Returns (step, state, meta), or None when there is no checkpoint at all. Raises
     CheckpointMismatchError when a checkpoint holds another model, RuntimeError when checkpoints
-    exist but none of them restores (all of them are then moved aside).
+    exist but none of them restores (NoRestorableCheckpointError; all of them are then moved aside).
     """
     steps = sorted(self._mgr.all_steps(), reverse=True)
     if not steps:
@@ -281,7 +285,7 @@ class Checkpointer:
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
         log.warning(msg)
         errors.append(f"{step}: {type(e).__name__}")
-    raise RuntimeError(f"no checkpoint in {self.directory} could be restored: {errors}")
+    raise NoRestorableCheckpointError(f"no checkpoint in {self.directory} could be restored: {errors}")
 
   def wait(self) -> None:
     self._mgr.wait_until_finished()
