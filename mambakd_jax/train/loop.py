@@ -172,10 +172,11 @@ _NOT_RUN_SHAPING = frozenset({
     "train.max_nonfinite_in_row", "train.mesh_axes", "data.root", "data.num_workers", "data.synthetic.workers"})
 ALLOW_CHANGED_RUN_ENV = "MAMBAKD_ALLOW_CHANGED_RUN"
 
+# Dataset counter -> (dataset attribute holding the limit, what happened).
 _TRUNCATIONS = {
-    "points_subsampled": ("P", "max_points", "more points than max_points={} (subsampled)"),
-    "boxes_truncated": ("M", "max_boxes", "more GT boxes than max_boxes={} (the extra boxes dropped)"),
-    "voxel_capacity_drops": ("V", "max_voxels", "more voxels than max_voxels={} (their points dropped)"),
+    "points_subsampled": ("P", "more points than max_points={} (subsampled)"),
+    "boxes_truncated": ("M", "more GT boxes than max_boxes={} (the extra boxes dropped)"),
+    "voxel_capacity_drops": ("V", "more voxels than max_voxels={} (their points dropped)"),
 }
 
 
@@ -421,8 +422,8 @@ def _report_truncations(counts: Mapping[str, int], dataset: Any, desc: str, epoc
     return {}
   parts = []
   for k, n in sorted(counts.items()):
-    attr, name, text = _TRUNCATIONS.get(k, (None, k, k + " ({})"))
-    parts.append(f"{n} samples had " + text.format(getattr(dataset, attr, "?") if attr else ""))
+    attr, text = _TRUNCATIONS.get(k, (None, k))
+    parts.append(f"{n} samples had " + (text.format(getattr(dataset, attr, "?")) if attr else text))
   if jax.process_index() == 0:
     warnings.warn(f"{desc} epoch {epoch}: " + "; ".join(parts) + " (raise config.data.<limit> to keep them)",
                   RuntimeWarning)
