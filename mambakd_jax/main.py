@@ -33,7 +33,6 @@ import ast
 import json
 import os
 import sys
-import tempfile
 import warnings
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -170,16 +169,22 @@ def _model_dir(workdir: str) -> Optional[str]:
 
 
 def _same_model(config, d: str) -> bool:
-  """True when the `config.json` of stage `d` (or of `d/..` for a checkpoints/ dir) records the model
-  section of `config`."""
-  if os.path.basename(os.path.normpath(d)) == "checkpoints":
-    d = os.path.dirname(os.path.normpath(d))
+  """True when the newest checkpoint of stage `d` records the model section of `config` (the run
+  signature in its metadata, see train/loop.py); False when unknown."""
+  from mambakd_jax.train import loop
+  from mambakd_jax.train.checkpoint import Checkpointer
+  ckdir = d if os.path.basename(os.path.normpath(d)) == "checkpoints" else os.path.join(d, "checkpoints")
   try:
-    with open(os.path.join(d, "config.json")) as f:
-      saved = json.load(f).get("model")
-  except (OSError, ValueError, AttributeError):
+    with Checkpointer(ckdir, async_save=False) as ck:
+      newest = ck.newest_meta()
+  except Exception:  # unreadable: the shape check decides
     return False
-  return saved == json.loads(config.model.to_json_best_effort())
+  old = (newest[1].get("run") or {}) if newest else {}
+  new = loop.run_signature(config, ("model",))
+  if old.get("sha256", {}).get("model") == new["sha256"]["model"]:
+    return True
+  shared = set(old.get("values", {})) & set(new["values"])
+  return bool(shared) and all(old["values"][k] == new["values"][k] for k in shared)
 
 
 def _restore_checked(config, d: str) -> Tuple[int, Dict[str, Any]]:
@@ -234,8 +239,8 @@ def read_points(config, path: str):
 def _output_file(workdir: str, name: str) -> Tuple[str, str]:
   """(final path, temporary path) in `workdir`, checking it is writable before any compute."""
   os.makedirs(workdir, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=workdir, prefix=f".{name}.", suffix=".tmp")
-  os.close(fd)
+  tmp = os.path.join(workdir, f".{name}.{os.getpid()}.tmp")
+  open(tmp, "w").close()   # raises here when the directory is not writable
   return os.path.join(workdir, name), tmp
 
 
