@@ -101,8 +101,32 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.name = "custom"
     d.class_names = list(LIVOX_CLASSES)
     d.max_sweeps = 1
+    d.val_split = "test"            # the world's splits (ImageSets/train.txt, test.txt)
+    # Geometry for a legged robot with Mid-360s (40 m range at 10 % reflectivity): a 76.8 m square
+    # around the robot and 8 m of height from 3 m below the sensors (ground at ~ -0.7 m) to 5 m above;
+    # at 0.3 x 0.3 x 0.25 m the grid is 256 x 256 x 32 (z: 32 cells, as the nuScenes grid the
+    # model's window shapes assume).
+    d.point_cloud_range = [-38.4, -38.4, -3.0, 38.4, 38.4, 5.0]
+    d.voxel_size = [0.3, 0.3, 0.25]
+    d.max_points = 40_000          # measured on the default world: <= 30k returns of 3 sensors per frame
+    d.max_voxels = 12_000          # measured: <= 5.3k occupied voxels per frame (before augmentation)
+    d.max_boxes = 64               # ~8 labelled objects per frame (paper: 7.8) + GT sampling
     d.augment.gt_sampling = True
     d.augment.sample_groups = {"Pedestrian": 2, "Car": 2, "Motorcyclist": 4}
+    # The embedded Livox-Legged-like world (data/livox_world.py), generated into <workdir>/data
+    # when root == "". Labels are kept inside the xy extent of point_cloud_range.
+    d.livox_world = ml_collections.ConfigDict()
+    d.livox_world.scenes = 60                # scenes of frames_per_scene frames; split by scene
+    d.livox_world.frames_per_scene = 4
+    d.livox_world.test_scenes = 12           # 4 : 1 as the paper's 2,000 train / 500 test
+    d.livox_world.seed = 0
+    d.livox_world.sensors = 3                # Mid-360s on the robot (top, front, rear)
+    d.livox_world.points_per_second = 200_000
+    d.livox_world.frame_dt = 0.5             # s between the frames of a scene
+    d.livox_world.place_radius = 35.0        # objects / clutter within this distance of the robot
+    d.livox_world.objects_per_scene = 10.0   # mean annotated objects placed per scene
+    d.livox_world.min_points = 3             # returns needed to label an object
+    d.livox_world.workers = 2
   return d
 
 

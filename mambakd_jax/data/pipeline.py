@@ -146,6 +146,10 @@ class Dataset:
 
   def _gt_database(self, progress: bool) -> Dict[str, Dict[str, np.ndarray]]:
     meta = _synthetic_meta(self.cfg.synthetic) if self.cfg.name == "synthetic" else {}
+    world_p = os.path.join(self.dataroot, "livox_world_meta.json")
+    if self.cfg.name == "custom" and os.path.isfile(world_p):   # a regenerated world: a new key
+      with open(world_p) as f:
+        meta = json.load(f)
     key = hashlib.md5(json.dumps([self.tokens, self.max_sweeps, self.class_names, self.dataroot,
                                   self.cfg.name, meta]).encode()).hexdigest()[:12]
     path = os.path.join(self.workdir, "cache", f"gtdb_{self.split}_{key}.npz")
@@ -501,6 +505,9 @@ def make_dataset(config, split: str, train: bool, workdir: Optional[str] = None,
                                                               int(data_cfg.max_sweeps), progress))
   elif name == "custom":
     root, version = data_cfg.root, ""
+    if not root and "livox_world" in data_cfg:   # the embedded Livox-Legged-like world (livox scale)
+      from mambakd_jax.data import livox_world  # pylint: disable=g-import-not-at-top
+      root = livox_world.ensure_world_root(data_cfg, workdir, progress)
     if not root:
       raise ValueError("config.data.root must point at a custom-format root for name='custom'")
     infos = custom_fmt.build_infos(root, split, list(data_cfg.class_names), check_points=False)
