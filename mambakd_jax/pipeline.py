@@ -1,15 +1,19 @@
 """The whole-paper pipeline (`python -m mambakd_jax.main --config configs/student_h.py`, mode `run`).
 
 Stages, each resumable (checkpoints + cached results in the workdir):
-  1. data: the synthetic nuScenes-format world is generated once into `<workdir>/data`
-     (or config.data.root is used);
+  1. data: the synthetic nuScenes-format world (scale `livox`: the Livox-Legged-like world of
+     data/livox_world.py, custom format) is generated once into `<workdir>/data` (or
+     config.data.root is used);
   2. teacher: trained in `<workdir>/teacher` (or loaded from config.teacher.ckpt);
   3. student without KD (config.run.student_without_kd) in `<workdir>/student`;
   4. student + KD (config.distill.method, default "ours": box-aware Mamba feature KD + head KD)
      in `<workdir>/student_kd`;
   5. evaluation of every model with the nuScenes metrics (numpy re-implementation of the devkit) on
-     the validation split, batch-1 latency / params of teacher and student, CPR;
-  6. a final table on stderr and one JSON line on stdout (also `<workdir>/results.json`).
+     the validation split (custom data: the Livox AP, per class at 2 m centre distance, and mAP),
+     batch-1 latency / params of teacher and student, CPR;
+  6. a final table on stderr (custom data: also the paper's Livox table) and one JSON line on stdout
+     (also `<workdir>/results.json`); the validation mAP per epoch of all trained models on one
+     plot, `<workdir>/validation_curve.png`.
 """
 
 from __future__ import annotations
@@ -132,10 +136,13 @@ def eval_config(config):
 
 def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optional[int] = None
              ) -> Dict[str, Any]:
-  """nuScenes metrics (mAP, NDS, per-class AP) of `variables` on `val_ds` (eval mode, batch 1)."""
+  """Metrics of `variables` on `val_ds` (eval mode, batch 1): the nuScenes metrics (mAP, NDS, per-class
+  AP) on nuScenes-format data, the Livox AP (`evaluate_custom`) on custom data."""
   from mambakd_jax.eval import export as ev_export
   from mambakd_jax.eval import nuscenes_metrics as nm
   del fns   # the forward comes from `forward_fn(config)` (shared compile)
+  if config.data.name == "custom":
+    return evaluate_custom(config, variables, val_ds, max_samples)
   fwd = forward_fn(config)
   dets = {}
   n = 0
@@ -149,8 +156,6 @@ def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optiona
       break
   names = list(config.data.class_names)
   root, version = val_ds.dataroot, val_ds.version
-  if config.data.name == "custom":
-    raise ValueError("the run pipeline evaluates nuScenes-format data; use --mode eval for custom data")
   transforms = ev_export.transforms_from_dataroot(root, version)
   sub = ev_export.detections_to_submission(dets, names, transforms, sample_tokens=list(dets))
   summary = nm.evaluate_nuscenes(root, version, str(config.data.val_split), sub, cfg=eval_config(config))
@@ -158,6 +163,44 @@ def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optiona
           "per_class_ap": {k: float(v) for k, v in summary["mean_dist_aps"].items()},
           "tp_errors": {k: float(v) for k, v in summary["tp_errors"].items()},
           "num_samples": len(dets)}
+
+
+def evaluate_custom(config, variables, val_ds, max_samples: Optional[int] = None) -> Dict[str, Any]:
+  """The paper's Livox-Legged metric on custom data: per-class AP by BEV centre distance
+  (config.eval.livox_distance, 2 m) and mAP over config.data.class_names (eval/livox.py).
+
+  GT boxes whose centre lies outside the xy point-cloud range are left out (the detector cannot
+  see them; the batches drop them the same way), as are classes not in class_names.
+  """
+  from mambakd_jax.eval import export as ev_export
+  from mambakd_jax.eval import livox
+  fwd = forward_fn(config)
+  dets: Dict[str, Dict[str, np.ndarray]] = {}
+  for batch, tokens in val_ds.eval_iterator(1):
+    d = jax.device_get(fwd(variables, batch))
+    for t, row in ev_export.from_batch(tokens, d.boxes, d.scores, d.labels, d.mask).items():
+      if t:
+        dets[t] = row
+    if max_samples is not None and len(dets) >= max_samples:
+      break
+  by_token = {val_ds.info(i)["token"]: val_ds.info(i) for i in range(len(val_ds))}
+  r = np.asarray(config.data.point_cloud_range, np.float64)
+  gts, preds = [], []
+  for t, p in dets.items():
+    info = by_token[t]
+    g = np.asarray(info["gt_boxes"], np.float64).reshape(len(info["gt_names"]), -1)
+    inside = (g[:, 0] >= r[0]) & (g[:, 0] < r[3]) & (g[:, 1] >= r[1]) & (g[:, 1] < r[4])
+    gts.append({"gt_boxes": g[inside], "gt_names": [n for n, k in zip(info["gt_names"], inside) if k]})
+    preds.append(p)
+  names = list(config.data.class_names)
+  res = livox.evaluate_livox_records(gts, preds, names, dist_th=float(config.eval.livox_distance),
+                                     min_recall=float(config.eval.livox_min_recall),
+                                     min_precision=float(config.eval.livox_min_precision))
+  order = [c for c in livox.PAPER_CLASS_ORDER if c in names] + [c for c in names
+                                                                if c not in livox.PAPER_CLASS_ORDER]
+  return {"metric": f"livox_ap@{res['dist_th']:g}m", "mAP": float(res["mAP"]),
+          "per_class_ap": {c: float(res["ap"][c]) for c in order}, "num_gt": res["num_gt"],
+          "num_pred": res["num_pred"], "num_samples": len(dets)}
 
 
 def variables_of(state) -> Dict[str, Any]:
@@ -215,9 +258,8 @@ def _write_eval(workdir: str, key: str, metrics: Mapping[str, Any]) -> None:
 
 
 def _eval_fn(config, fns, val_ds, workdir: str, tag: str) -> Optional[Callable]:
-  """Periodic validation inside the loop; the result of the last one is cached for the final table."""
-  if config.data.name == "custom":
-    return None
+  """Periodic validation inside the loop (nuScenes metrics, or the Livox AP on custom data); the
+  result of the last one is cached for the final table."""
 
   def fn(state):
     m = evaluate(config, fns, jax.device_get(variables_of(state)), val_ds, _eval_limit(config))
@@ -312,6 +354,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   _log(f"data: {len(train_ds)} train / {len(val_ds)} val samples ({time.time() - t0:.0f}s)")
   t_cfg = teacher_config(config)
   rows: Dict[str, Dict[str, Any]] = {}
+  histories: Dict[str, Any] = {}   # model -> validation history [{"epoch", "mAP", ...}]
 
   # Teacher.
   t_dir = os.path.join(workdir, "teacher")
@@ -322,7 +365,8 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
     os.makedirs(t_eval_dir, exist_ok=True)
   else:
     _log("stage: teacher")
-    t_vars, _ = train_detector(t_cfg, t_dir, train_ds, val_ds, desc="teacher")
+    t_vars, t_res = train_detector(t_cfg, t_dir, train_ds, val_ds, desc="teacher")
+    histories[t_cfg.name] = t_res.history
   t_fns = loop.detector_fns(t_cfg)
   rows["teacher"] = {"name": t_cfg.name, **_cached_eval(t_cfg, t_fns, t_vars, val_ds, t_dir,
                                                          "teacher-ckpt" if str(config.teacher.ckpt) else "teacher")}
@@ -332,12 +376,14 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   if bool(config.run.student_without_kd):
     _log(f"stage: {config.name} without KD")
     s_dir = os.path.join(workdir, "student")
-    s_vars, _ = train_detector(config, s_dir, train_ds, val_ds, desc="student")
+    s_vars, s_res = train_detector(config, s_dir, train_ds, val_ds, desc="student")
+    histories[f"{config.name}"] = s_res.history
     rows["student"] = {"name": f"{config.name}", **_cached_eval(config, s_fns, s_vars, val_ds, s_dir, "student")}
 
   _log(f"stage: {config.name} + KD ({config.distill.method})")
   k_dir = os.path.join(workdir, "student_kd")
-  k_vars, _ = distill_student(config, t_cfg, t_vars, k_dir, train_ds, val_ds)
+  k_vars, k_res = distill_student(config, t_cfg, t_vars, k_dir, train_ds, val_ds)
+  histories[f"{config.name}+KD"] = k_res.history
   rows["student_kd"] = {"name": f"{config.name}+KD", **_cached_eval(config, s_fns, k_vars, val_ds, k_dir, "distill")}
 
   _log("stage: batch-1 latency and parameters")
@@ -361,10 +407,38 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   result = {"mode": "run", "config": config.name, "scale": config.scale, "workdir": workdir,
             "device": device, "seconds": round(time.time() - t0, 1),
             "models": rows}
+  curve = validation_curves(histories, os.path.join(workdir, "validation_curve.png"),
+                            custom=config.data.name == "custom")
+  if curve:
+    result["validation_curve"] = curve
+  if config.data.name == "custom":
+    result["livox_table"] = livox_rows_table(rows)
   with open(os.path.join(workdir, "results.json"), "w") as f:
     json.dump(result, f, indent=2)
   print(format_table(rows, result["device"]), file=sys.stderr, flush=True)
+  if "livox_table" in result:
+    print(result["livox_table"], file=sys.stderr, flush=True)
   return result
+
+
+def validation_curves(histories: Mapping[str, Any], path: str, custom: bool = False) -> Optional[str]:
+  """The validation mAP per epoch of every trained model on one plot (the paper's validation-curve
+  figure); None when no model has a validation history (e.g. a loaded teacher only)."""
+  from mambakd_jax.eval import plots
+  runs = {k: v for k, v in histories.items() if v and any("mAP" in r for r in v)}
+  if not runs:
+    return None
+  title = "Validation mAP over training epochs" + (" (Livox AP, 2 m)" if custom else "")
+  return plots.plot_validation_curve(runs, path, title=title)
+
+
+def livox_rows_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
+  """The paper's Livox table (latency, per-class AP, mAP) of the run's models."""
+  from mambakd_jax.eval import livox
+  table = {r["name"]: {"ap": r["per_class_ap"], "mAP": r["mAP"], "latency_ms": r.get("latency_ms")}
+           for r in rows.values()}
+  order = [c for c in livox.PAPER_CLASS_ORDER if all(c in t["ap"] for t in table.values())]
+  return livox.livox_table(table, class_order=order)
 
 
 def format_table(rows: Mapping[str, Mapping[str, Any]], device: str = "") -> str:

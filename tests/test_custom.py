@@ -101,9 +101,61 @@ def test_pipeline_on_custom(root, tmp_path):
   c.data.voxel_size = [0.4, 0.4, 0.5]
   c.data.max_points, c.data.max_voxels, c.data.max_boxes = 1000, 512, 8
   c.data.num_workers = 0
+  if "capacity_buckets" in c.data:
+    c.data.capacity_buckets = []   # the full static shape
   ds = make_dataset(c, "train", True, workdir=str(tmp_path / "wd"), progress=False)
   b = next(ds.iterator(2))
   check_batch(b)
   assert b["points"].shape == (2, 1000, 5)
   assert set(np.unique(b["gt_labels"])) <= {-1, 0, 1, 2}
   assert c.data.class_names == list(LIVOX_CLASSES) == list(custom.LIVOX_PRESET)
+
+
+@pytest.mark.parametrize("content,match,line", [
+    ("000000\n000001 000002\n", "one sample id per line", 2),
+    ("000000\n# c\n../000001\n", "one sample id per line", 3),
+    ("000000\n000001\n000000\n", "duplicate sample id '000000' \\(first on line 1\\)", 3),
+])
+def test_split_file_errors_name_file_and_line(root, content, match, line):
+  p = os.path.join(root, "ImageSets", "train.txt")
+  with open(p, "w") as f:
+    f.write(content)
+  with pytest.raises(ValueError, match=match) as e:
+    custom.build_infos(root, "train", LIVOX_CLASSES)
+  assert f"{p}:{line}:" in str(e.value)
+
+
+def test_empty_split_and_missing_label_file(root):
+  p = os.path.join(root, "ImageSets", "val.txt")
+  with open(p, "w") as f:
+    f.write("# nothing\n\n")
+  with pytest.raises(ValueError, match="no sample ids") as e:
+    custom.build_infos(root, "val", LIVOX_CLASSES)
+  assert p in str(e.value)
+  os.remove(os.path.join(root, "labels", "000002.txt"))
+  with pytest.raises(ValueError, match="label file not found") as e:
+    custom.build_infos(root, "train", LIVOX_CLASSES)
+  assert os.path.join(root, "labels", "000002.txt") in str(e.value)
+
+
+def test_malformed_dataset_through_the_pipeline(root, tmp_path):
+  """make_dataset on a custom root reports the bad label file and line, and a bad point file by name."""
+  from mambakd_jax.data.pipeline import make_dataset
+  c = make_config("livox")
+  c.data.root = root
+  c.data.num_workers = 0
+  c.data.augment.gt_sampling = False
+  lp = os.path.join(root, "labels", "000001.txt")
+  with open(lp, "a") as f:
+    f.write("1 2 3 4 5 6 0.1 pedestrians\n")
+  with pytest.raises(ValueError, match="unknown class 'pedestrians'") as e:
+    make_dataset(c, "train", True, workdir=str(tmp_path / "wd"), progress=False)
+  assert f"{lp}:5:" in str(e.value)
+  bp = os.path.join(root, "points", "000003.bin")
+  os.remove(os.path.join(root, "points", "000003.npy"))
+  with open(bp, "wb") as f:
+    f.write(b"\0" * 10)                       # not float32 x 4
+  ds = make_dataset(c, "val", False, workdir=str(tmp_path / "wd"), progress=False)
+  with pytest.raises(ValueError, match="not a multiple of 4") as e:
+    ds[0]
+  assert bp in str(e.value)

@@ -1,18 +1,22 @@
-"""Livox AP by centre distance vs the devkit's accumulate / calc_ap (an independent reference)."""
+"""Livox AP by centre distance vs two independent references: the devkit's accumulate / calc_ap and
+a plain greedy-matching loop written here."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-pytest.importorskip("nuscenes")
+from mambakd_jax.eval import livox
 
-from nuscenes.eval.common.data_classes import EvalBoxes  # noqa: E402
-from nuscenes.eval.common.utils import center_distance  # noqa: E402
-from nuscenes.eval.detection import algo as dk  # noqa: E402
-from nuscenes.eval.detection.data_classes import DetectionBox  # noqa: E402
-
-from mambakd_jax.eval import livox  # noqa: E402
+try:
+  from nuscenes.eval.common.data_classes import EvalBoxes
+  from nuscenes.eval.common.utils import center_distance
+  from nuscenes.eval.detection import algo as dk
+  from nuscenes.eval.detection.data_classes import DetectionBox
+  HAVE_DEVKIT = True
+except ImportError:  # the naive reference below still runs
+  HAVE_DEVKIT = False
+needs_devkit = pytest.mark.skipif(not HAVE_DEVKIT, reason="nuscenes-devkit not installed")
 
 CLASSES = ("Pedestrian", "Car", "Motorcyclist")
 DK_NAME = ("pedestrian", "car", "motorcycle")  # stand-ins for the devkit's class check
@@ -53,6 +57,7 @@ def _devkit_ap(gb, gl, pb, ps, pl, cls, th, min_recall, min_precision):
   return dk.calc_ap(md, min_recall, min_precision)
 
 
+@needs_devkit
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("th,mr,mp", [(2.0, 0.1, 0.1), (1.0, 0.0, 0.0)])
 def test_ap_matches_devkit(seed, th, mr, mp):
@@ -63,6 +68,74 @@ def test_ap_matches_devkit(seed, th, mr, mp):
     assert r["ap"][name] == pytest.approx(_devkit_ap(gb, gl, pb, ps, pl, c, th, mr, mp), abs=1e-12)
   assert r["mAP"] == pytest.approx(np.mean(list(r["ap"].values())))
   assert r["num_gt"]["Car"] == sum(int((l == 1).sum()) for l in gl)
+
+
+def _naive_ap(gb, gl, pb, ps, pl, cls, th, min_recall, min_precision):
+  """Greedy matching by descending score, each GT used once, a match when the BEV centre distance
+  is < th; precision sampled at 101 recall points (0 beyond the last recall), the points up to
+  min_recall dropped, min_precision subtracted and renormalised (nuScenes calc_ap)."""
+  preds = [(ps[i][j], i, j) for i in range(len(pb)) for j in range(len(pb[i])) if pl[i][j] == cls]
+  preds.sort(key=lambda p: -p[0])
+  npos = sum(int(np.sum(np.asarray(l) == cls)) for l in gl)
+  if npos == 0 or not preds:
+    return 0.0
+  taken = set()
+  tp, fp = [], []
+  for _, i, j in preds:
+    best, best_d = None, np.inf
+    for k in range(len(gb[i])):
+      if gl[i][k] != cls or (i, k) in taken:
+        continue
+      d = float(np.hypot(gb[i][k][0] - pb[i][j][0], gb[i][k][1] - pb[i][j][1]))
+      if d < best_d:
+        best, best_d = k, d
+    if best is not None and best_d < th:
+      taken.add((i, best))
+      tp.append(1), fp.append(0)
+    else:
+      tp.append(0), fp.append(1)
+  ctp, cfp = np.cumsum(tp), np.cumsum(fp)
+  prec, rec = ctp / (ctp + cfp), ctp / npos
+  samples = []
+  for r in np.linspace(0, 1, 101):
+    if r > rec[-1]:
+      samples.append(0.0)
+    else:
+      samples.append(float(np.interp(r, rec, prec)))
+  kept = [max(p - min_precision, 0.0) for p in samples[int(round(100 * min_recall)) + 1:]]
+  return float(np.mean(kept)) / (1.0 - min_precision)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("th,mr,mp", [(2.0, 0.1, 0.1), (2.0, 0.0, 0.0), (0.5, 0.1, 0.1)])
+def test_ap_matches_naive_loop(seed, th, mr, mp):
+  rng = np.random.default_rng(100 + seed)
+  gb, gl, pb, ps, pl = _scene(rng, 8)
+  ps = [rng.permutation(len(s)) / max(1, len(s)) + rng.uniform(0, 1e-3, len(s)) + i
+        for i, s in enumerate(ps)]   # distinct scores (tie order is the devkit's convention)
+  r = livox.evaluate_livox(gb, gl, pb, ps, pl, CLASSES, dist_th=th, min_recall=mr, min_precision=mp)
+  for c, name in enumerate(CLASSES):
+    assert r["ap"][name] == pytest.approx(_naive_ap(gb, gl, pb, ps, pl, c, th, mr, mp), abs=1e-9), name
+  assert r["mAP"] == pytest.approx(np.mean([r["ap"][n] for n in CLASSES]))
+
+
+def test_two_metre_threshold_by_hand():
+  """One car GT at the origin; predictions at 1.9 m (score 0.9) and 0.1 m (0.5): the greedy loop
+  matches the higher score first (1.9 m < 2 m), so the closer one is a false positive."""
+  gb, gl = [np.array([[0, 0, 0, 4, 2, 1.5, 0]])], [np.array([1])]
+  pb = [np.array([[1.9, 0, 0, 4, 2, 1.5, 0], [0.1, 0, 0, 4, 2, 1.5, 0]])]
+  r = livox.evaluate_livox(gb, gl, pb, [np.array([0.9, 0.5])], [np.array([1, 1])], CLASSES,
+                           min_recall=0.0, min_precision=0.0)
+  # P/R points (1, 1) and (1, 1/2): precision 1 at the recall points 0.01 .. 0.99 and, at recall
+  # 1, that of the last prediction there (1/2, numpy interpolation as in the devkit).
+  assert r["ap"]["Car"] == pytest.approx((99 + 0.5) / 100)
+  pb2 = [np.array([[2.0, 0, 0, 4, 2, 1.5, 0], [0.1, 0, 0, 4, 2, 1.5, 0]])]   # 2.0 m: not < 2 m
+  r2 = livox.evaluate_livox(gb, gl, pb2, [np.array([0.9, 0.5])], [np.array([1, 1])], CLASSES,
+                            min_recall=0.0, min_precision=0.0)
+  # P/R points (recall 0, precision 0) and (1, 1/2): precision r / 2 at recall r, averaged over
+  # the 100 recall points 0.01 .. 1.
+  assert r2["ap"]["Car"] == pytest.approx(np.mean(np.arange(1, 101) / 100 / 2))
+  assert r2["ap"]["Pedestrian"] == 0.0 and r2["num_gt"]["Pedestrian"] == 0
 
 
 def test_perfect_and_padded():

@@ -67,10 +67,22 @@ def read_ids(root: str, split: str) -> List[str]:
   p = os.path.join(root, "ImageSets", f"{split}.txt")
   if not os.path.isfile(p):
     raise ValueError(f"split file not found: {p} (expected ImageSets/{split}.txt under {root})")
+  ids: List[str] = []
+  first: Dict[str, int] = {}
   with open(p) as f:
-    ids = [ln.strip() for ln in f if ln.strip() and not ln.startswith("#")]
-  if len(set(ids)) != len(ids):
-    raise ValueError(f"{p}: duplicate sample ids")
+    for ln, line in enumerate(f, start=1):
+      s = line.strip()
+      if not s or s.startswith("#"):
+        continue
+      if len(s.split()) != 1 or "/" in s or "\\" in s or s in (".", ".."):
+        raise ValueError(f"{p}:{ln}: expected one sample id per line (a file name stem without "
+                         f"spaces or '/'), got {s!r}")
+      if s in first:
+        raise ValueError(f"{p}:{ln}: duplicate sample id {s!r} (first on line {first[s]})")
+      first[s] = ln
+      ids.append(s)
+  if not ids:
+    raise ValueError(f"{p}: no sample ids (one id per line, e.g. 000000 for points/000000.bin)")
   return ids
 
 
