@@ -10,6 +10,15 @@ to its ground-truth boxes too, and prints the per-frame latency. With `--random-
 detector has untrained weights: its detections are meaningless and only the latency counts (the
 output says so). Frames are mapped to a robot frame with x forward (nuScenes LIDAR_TOP has y
 forward, so it is rotated by -90 degrees).
+
+    python experiments/robot_demo.py --model WORKDIR_OR_ARTIFACT --walk 30 --plot stop.png
+
+`--walk N` instead runs a synthetic walking sequence of the Livox-Legged-like world
+(`mambakd_jax.data.livox_world`, robot frame = the model's frame, x forward) of N frames at
+`--walk-dt` s (default 1/3 s: the ~3 Hz of the paper's onboard deployment): the first scene of
+`--walk-seed` in which a pedestrian enters the corridor. Per frame it compares the stop decision
+from the detections with the one from the true pedestrian boxes (every pedestrian of the world,
+seen or occluded) and reports the precision / recall of "stop", the latency per frame and a plot.
 """
 
 from __future__ import annotations
@@ -79,6 +88,80 @@ def random_init_artifact(config_name: str, scale: str, out_dir: str) -> str:
   return dexp.export_detector(cfg, variables, out_dir, random_init=True)
 
 
+def find_walk_scene(seed: int, frames: int, dt: float, corridor, sensors: int, pps: int,
+                    label_range, max_tries: int = 40) -> List[Dict[str, Any]]:
+  """Frames of the first scene (index 0, 1, ...) where a pedestrian is in the corridor in some but
+  not all frames (scenes are cheap to screen: only the object boxes, no ray casting)."""
+  from mambakd_jax.data import livox_world as lw
+  rig = lw.make_rig(seed, sensors)
+  for idx in range(max_tries):
+    rng = np.random.default_rng([seed, idx])
+    scene = lw.make_scene(rng, max(1, int(rng.poisson(10.0))), 35.0, (frames - 1) * dt)
+    ped = np.array([n == "Pedestrian" for n in scene.objs.names])
+    n_stop = 0
+    for k in range(frames):
+      tm = k * dt + lw.FRAME_TIME / 2
+      p, _, yaw = lw._pose(tm, scene.speed, scene.wobble)  # pylint: disable=protected-access
+      b = scene.boxes_at(tm)[ped]
+      rel = (b[:, :3] - p) @ lw.syn.rotz(-yaw).T
+      boxes = np.c_[rel, b[:, 3:6], b[:, 6] - yaw]
+      n_stop += safety.check_corridor(boxes, np.zeros(len(boxes), np.int64), ["Pedestrian"], corridor,
+                                      classes=("Pedestrian",)).in_path
+    if 0 < n_stop < frames and scene.speed > 0.2:
+      return lw.simulate_scene(seed, idx, frames=frames, frame_dt=dt, rig=rig, place_radius=35.0,
+                               objects_per_scene=10.0, points_per_second=pps, label_range=label_range,
+                               min_points=3)
+  raise RuntimeError(f"no walking scene with a pedestrian entering the corridor in {max_tries} tries")
+
+
+def walk(det, a, corridor, classes, untrained: bool) -> int:
+  """The walking-sequence demo (module docstring)."""
+  r = det.point_cloud_range
+  frames = find_walk_scene(a.walk_seed, a.walk, a.walk_dt, corridor, a.walk_sensors, a.walk_pps,
+                           (r[0], r[1], r[3], r[4]))
+  det_classes = tuple(c for c in classes if c.lower() in {n.lower() for n in det.class_names})
+  print(f"walking sequence: scene {frames[0]['id'][:4]} ({frames[0]['layout']}, robot "
+        f"{frames[0]['speed']:.2f} m/s), {len(frames)} frames every {a.walk_dt:.3f} s")
+  print(f"{'frame':<9} {'t (s)':>6} {'points':>7} {'ms':>7} {'dets':>5} {'stop(det)':>9} {'stop(GT)':>8}")
+  rows = []
+  for f in frames:
+    out = det(f["points"], a.score_thresh, intensity_scale=1.0)
+    boxes, names, _ = f["objects"]
+    lab = np.array([0 if n.lower() in {c.lower() for c in classes} else 1 for n in names], np.int64)
+    gt = safety.check_corridor(boxes.reshape(-1, 7), lab, ["Pedestrian", "other"], corridor,
+                               classes=("Pedestrian",)).in_path
+    rep = safety.check_corridor(out["boxes"], out["labels"], det.class_names, corridor, out["scores"],
+                                classes=det_classes, score_thresh=a.score_thresh)
+    rows.append({"frame": f["id"], "time": f["time"], "points": int(len(f["points"])),
+                 "latency_ms": float(det.last_timing["total_ms"]), "detections": int(len(out["scores"])),
+                 "stop_detections": bool(rep.in_path), "stop_gt": bool(gt),
+                 "nearest_detection_m": rep.nearest_distance})
+    x = rows[-1]
+    print(f"{x['frame']:<9} {x['time']:>6.2f} {x['points']:>7} {x['latency_ms']:>7.1f} {x['detections']:>5} "
+          f"{str(x['stop_detections']):>9} {str(x['stop_gt']):>8}")
+  d = np.array([x["stop_detections"] for x in rows])
+  g = np.array([x["stop_gt"] for x in rows])
+  tp, fp, fn = int((d & g).sum()), int((d & ~g).sum()), int((~d & g).sum())
+  prec = tp / (tp + fp) if tp + fp else float("nan")
+  rec = tp / (tp + fn) if tp + fn else float("nan")
+  lat = [x["latency_ms"] for x in rows]
+  # The first call compiles nothing (the detector is warm) but the median is the steady-state number.
+  print(f"stop: precision {prec:.3f}, recall {rec:.3f} (TP {tp}, FP {fp}, FN {fn}, frames {len(rows)}); "
+        f"latency median {np.median(lat):.1f} ms" + ("  [UNTRAINED weights]" if untrained else ""))
+  summary = {"precision": prec, "recall": rec, "tp": tp, "fp": fp, "fn": fn,
+             "median_latency_ms": float(np.median(lat)), "untrained": untrained}
+  if a.plot:
+    from mambakd_jax.eval.plots import stop_timeline_plot
+    stop_timeline_plot([x["time"] for x in rows], g, d, lat, a.plot,
+                       title=f"Stop for pedestrians: precision {prec:.2f}, recall {rec:.2f}")
+    print(f"plot: {a.plot}")
+  if a.out:
+    with open(a.out, "w") as f:
+      json.dump({"machine": common.machine(), "date": common.now(), "walk": summary, "frames": rows},
+                f, indent=2, default=str)
+  return 0
+
+
 def main(argv: Optional[List[str]] = None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--model", help="exported artifact dir or training workdir")
@@ -91,6 +174,13 @@ def main(argv: Optional[List[str]] = None) -> int:
   p.add_argument("--score-thresh", type=float, default=0.3)
   p.add_argument("--repeats", type=int, default=5, help="timed runs per frame (after the warm-up)")
   p.add_argument("--out", help="write the per-frame results as JSON here")
+  p.add_argument("--walk", type=int, default=0, metavar="N",
+                 help="run an N-frame walking sequence of the Livox-Legged-like world instead")
+  p.add_argument("--walk-dt", type=float, default=1 / 3, help="seconds between walking frames")
+  p.add_argument("--walk-seed", type=int, default=0)
+  p.add_argument("--walk-sensors", type=int, default=3)
+  p.add_argument("--walk-pps", type=int, default=200_000, help="points per second per sensor")
+  p.add_argument("--plot", help="walking sequence: write the per-frame decision / latency plot here")
   a = p.parse_args(argv)
   if bool(a.model) == bool(a.random_init):
     p.error("give exactly one of --model or --random-init")
@@ -109,6 +199,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         f"range {det.point_cloud_range}, max points {det.max_points}, classes {det.class_names}"
         + ("  [UNTRAINED weights: detections are meaningless, latency only]" if untrained else ""))
   print(f"corridor: {corridor.width} m wide, {corridor.length} m long; stop classes {classes}")
+  if a.walk:
+    return walk(det, a, corridor, classes, untrained)
   header = f"{'frame':<9} {'points':>7} {'in range':>8} {'first ms':>9} {'median ms':>9} {'dets':>5} {'stop(det)':>9} {'stop(GT)':>8} {'GT hits':>7}"
   print(header)
   results = []

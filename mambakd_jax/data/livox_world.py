@@ -427,7 +427,8 @@ def label_lines(scene: Scene, boxes: np.ndarray, counts: np.ndarray, label_range
 def simulate_scene(seed: int, scene_idx: int, *, frames: int, frame_dt: float, rig, place_radius: float,
                    objects_per_scene: int, points_per_second: int, label_range: Sequence[float],
                    min_points: int) -> List[Dict[str, Any]]:
-  """All frames of one scene: [{"id", "points", "labels", "time", "pose"}] (in memory)."""
+  """All frames of one scene (in memory): [{"id", "points", "labels", "time", "pose", "objects":
+  (boxes (K, 7), names, returns) of every annotated object in the robot frame, seen or not}]."""
   rng = np.random.default_rng([seed, scene_idx])
   t_end = (frames - 1) * frame_dt
   n_obj = max(1, int(rng.poisson(objects_per_scene)))
@@ -437,8 +438,10 @@ def simulate_scene(seed: int, scene_idx: int, *, frames: int, frame_dt: float, r
     t = k * frame_dt
     pts, boxes, counts = simulate_frame(rng, scene, rig, t, points_per_second)
     p, _, yaw = _pose(t + FRAME_TIME / 2, scene.speed, scene.wobble)
+    ann = scene.objs.annotated
     out.append({"id": f"{scene_idx:04d}_{k:03d}", "points": pts, "time": t,
                 "labels": label_lines(scene, boxes, counts, label_range, min_points),
+                "objects": (boxes[ann], [n for n, a in zip(scene.objs.names, ann) if a], counts[ann]),
                 "pose": [float(p[0]), float(p[1]), float(p[2]), float(yaw)], "speed": scene.speed,
                 "layout": scene.layout})
   return out

@@ -226,3 +226,33 @@ def plot_validation_curve(history: Any, path: str,
   if not curves:
     raise ValueError("plot_validation_curve: no (epoch, mAP) rows in the history")
   return validation_curve(curves, path, title=title)
+
+
+def stop_timeline_plot(times: Sequence[float], gt_stop: Sequence[bool], det_stop: Sequence[bool],
+                       latency_ms: Sequence[float], path: str,
+                       title: str = "Stop for pedestrians: decision per frame") -> str:
+  """Per frame of a walking sequence: the ground-truth and detected "stop" decisions (top) and the
+  detector's latency (bottom)."""
+  t = np.asarray(times, np.float64)
+  g, d = np.asarray(gt_stop, bool), np.asarray(det_stop, bool)
+  lat = np.asarray(latency_ms, np.float64)
+  if not (len(t) == len(g) == len(d) == len(lat)) or len(t) == 0:
+    raise ValueError("stop_timeline_plot: times, gt_stop, det_stop and latency_ms need one equal, "
+                     "non-zero length")
+  fig = Figure(figsize=(8, 4.8))
+  ax = fig.add_subplot(211)
+  bx = fig.add_subplot(212, sharex=ax)
+  w = float(np.median(np.diff(t))) * 0.8 if len(t) > 1 else 0.1
+  ax.bar(t, g * 1.0, width=w, color=GT_COLOR, alpha=0.35, label="stop (ground truth)")
+  ax.step(t, d * 1.0, where="mid", color=PRED_COLOR, lw=1.8, label="stop (detections)")
+  ax.set_yticks([0, 1])
+  ax.set_yticklabels(["go", "stop"])
+  ax.set_ylim(-0.1, 1.25)
+  ax.legend(loc="upper right", fontsize=8, ncol=2)
+  ax.set_title(title)
+  bx.plot(t, lat, "-o", ms=3, color=CURVE_COLORS[1])
+  bx.set_xlabel("time (s)")
+  bx.set_ylabel("latency (ms)")
+  bx.grid(alpha=0.3)
+  fig.tight_layout()
+  return _save(fig, path)

@@ -1,0 +1,84 @@
+"""The custom-data pipeline end to end at tiny scale: the Livox-Legged-like world as the `livox`
+scale's default data -> `--mode train` (a few steps, validation with the Livox AP) -> `--mode eval`
+-> per-class AP of Car / Pedestrian / Motorcyclist, and the validation curves on one plot."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from mambakd_jax.config import LIVOX_CLASSES, make_config
+
+
+def tiny_livox_config():
+  """`make_config("livox")` (custom data, 3 classes, the embedded world) with the tiny model,
+  schedule and grid of scale "tiny" and a small world (3 scenes of 2 frames, 2 sensors)."""
+  c = make_config("livox", name="tiny_livox")
+  t = make_config("tiny")
+  c.model, c.train = t.model, t.train
+  c.train.steps, c.train.ckpt_every_steps = 2, 2   # one epoch of the 4 training frames
+  for k in ("point_cloud_range", "voxel_size", "max_points", "max_voxels", "max_boxes"):
+    c.data[k] = t.data[k]
+  if "capacity_buckets" in c.data:
+    c.data.capacity_buckets = []
+  c.data.num_workers = 0
+  c.data.augment.gt_sampling = False
+  c.eval.latency_runs, c.eval.latency_warmup = 1, 1
+  for k, v in dict(scenes=3, frames_per_scene=2, test_scenes=1, sensors=2, points_per_second=60_000,
+                   place_radius=11.0, objects_per_scene=8, workers=1).items():
+    c.data.livox_world[k] = v
+  return c
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  from mambakd_jax import main
+  c = tiny_livox_config()
+  wd = str(tmp_path_factory.mktemp("livox_run"))
+  res = main.mode_train(c, wd)
+  return c, wd, res
+
+
+def test_train_then_eval_livox_ap(trained):
+  from mambakd_jax import main
+  c, wd, res = trained
+  assert res["steps_run"] == int(c.train.steps)
+  assert res["metric"] == "livox_ap@2m"
+  assert list(res["per_class_ap"]) == ["Car", "Pedestrian", "Motorcyclist"]
+  assert all(0.0 <= v <= 1.0 for v in res["per_class_ap"].values())
+  assert res["mAP"] == pytest.approx(np.mean(list(res["per_class_ap"].values())))
+  assert res["num_samples"] == 2 and sum(res["num_gt"].values()) > 0
+  # The final validation of the loop is the cached evaluation, recorded in the history.
+  with open(os.path.join(wd, "train", "eval.json")) as f:
+    assert json.load(f)["metrics"]["mAP"] == res["mAP"]
+  rows = [json.loads(l) for l in open(os.path.join(wd, "train", "metrics.jsonl"))]
+  assert any("mAP" in r for r in rows)
+  assert os.path.isfile(os.path.join(wd, "train", "val_curve.png"))
+  ev = main.mode_eval(c, wd)
+  assert ev["per_class_ap"] == res["per_class_ap"] and ev["mAP"] == res["mAP"]
+  assert set(ev["num_gt"]) == set(LIVOX_CLASSES)
+
+
+def test_validation_curves_and_livox_table(tmp_path):
+  from mambakd_jax import pipeline
+  hist = {"teacher": [{"epoch": 1, "mAP": 0.1}, {"epoch": 2, "mAP": 0.3}],
+          "student_h": [{"epoch": 1, "mAP": 0.05}, {"epoch": 2, "mAP": 0.2}],
+          "student_h+KD": [{"epoch": 1, "mAP": 0.12}, {"epoch": 2, "mAP": 0.35}],
+          "loaded": []}
+  p = pipeline.validation_curves(hist, str(tmp_path / "curve.png"), custom=True)
+  assert p and os.path.getsize(p) > 10_000
+  assert pipeline.validation_curves({"t": []}, str(tmp_path / "none.png")) is None
+  from mambakd_jax.eval import plots
+  q = plots.stop_timeline_plot([0, 1 / 3, 2 / 3], [False, True, True], [False, False, True],
+                               [300.0, 310.0, 305.0], str(tmp_path / "stop.png"))
+  assert os.path.getsize(q) > 10_000
+  with pytest.raises(ValueError, match="equal"):
+    plots.stop_timeline_plot([0, 1], [True], [True], [1.0], str(tmp_path / "bad.png"))
+  rows = {"teacher": {"name": "teacher", "mAP": 0.5, "latency_ms": 30.0,
+                      "per_class_ap": {"Car": 0.9, "Pedestrian": 0.4, "Motorcyclist": 0.2}},
+          "student_kd": {"name": "student_h+KD", "mAP": 0.6, "latency_ms": 12.0,
+                         "per_class_ap": {"Car": 0.95, "Pedestrian": 0.5, "Motorcyclist": 0.35}}}
+  t = pipeline.livox_rows_table(rows).splitlines()
+  assert t[0].startswith("| Method | Latency (ms) | Car (%) | Pedestrian (%) | Motorcyclist (%)")
+  assert t[3] == "| student_h+KD | **12** | **95.00** | **50.00** | **35.00** | **60.00** |"
