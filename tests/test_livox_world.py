@@ -113,6 +113,8 @@ def test_scan_pattern_matches_spec():
     h = lw.REF_HEIGHT + s["nominal"][1][2]
     assert 0.5 <= h <= 0.7
     assert np.abs(s["calibrated"][1] - s["as_built"][1]).max() < 0.03
+  assert rig[0]["name"] == "top" and np.array_equal(rig[0]["calibrated"][0], np.eye(3))
+  assert np.array_equal(rig[0]["calibrated"][1], np.zeros(3))       # the reference frame itself
 
 
 def test_frame_points_ground_and_counts():

@@ -154,7 +154,7 @@ def make_rig(seed: int, num_sensors: int) -> List[Dict[str, Any]]:
     out = {"name": name, "nominal": (r0, t0)}
     for key, (et, ea) in (("as_built", MOUNT_ERR), ("calibrated", CALIB_ERR)):
       base_r, base_t = (r0, t0) if key == "as_built" else out["as_built"]
-      if name == "top" and key == "as_built":   # the reference defines the frame
+      if name == "top":   # the reference sensor defines the frame: exact by definition
         out[key] = (r0, t0)
         continue
       d = rot(*np.deg2rad(rng.normal(0, ea, 3)))
