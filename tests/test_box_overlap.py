@@ -121,15 +121,15 @@ def _random_scene(rng, shape, voxel_size, pc_range, batch=2, m=8, n=1500):
   return coords, mask, boxes, box_mask
 
 
-@pytest.mark.parametrize("scale, want_shape, want_cell", [
-    ("tiny", (2, 64, 64), (0.4, 0.4, 2.0)),
-    ("demo", (1, 128, 128), (0.4, 0.4, 4.0)),
-    ("nuscenes", (2, 360, 360), (0.3, 0.3, 4.0)),
+@pytest.mark.parametrize("seed, scale, want_shape, want_cell", [
+    (0, "tiny", (2, 64, 64), (0.4, 0.4, 2.0)),
+    (1, "demo", (1, 128, 128), (0.4, 0.4, 4.0)),
+    (2, "nuscenes", (2, 360, 360), (0.3, 0.3, 4.0)),
 ])
-def test_final_level_matches_shapely(scale, want_shape, want_cell):
+def test_final_level_matches_shapely(seed, scale, want_shape, want_cell):
   _, shape, cell, pcr = _final_level(scale)
   assert tuple(shape) == want_shape and cell == pytest.approx(want_cell)
-  rng = np.random.default_rng(len(scale))
+  rng = np.random.default_rng(seed)
   coords, mask, boxes, box_mask = _random_scene(rng, shape, cell, pcr)
   got = _select(coords, mask, shape, boxes, box_mask, cell, pcr)
   sure, _ = _check_against_naive(coords, mask, boxes, box_mask, cell, pcr, got)
