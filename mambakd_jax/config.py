@@ -44,6 +44,9 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
   d.max_points = 300_000          # P: points per sample after padding
   d.max_voxels = 60_000           # V: voxels per sample after padding
   d.max_boxes = 128               # M: GT boxes per sample after padding
+  # Capacity buckets (data/buckets.py): a batch is cut to the smallest of these fractions of V / P
+  # that holds its largest sample, so compute follows the real voxel count; [] = always V / P.
+  d.capacity_buckets = [0.125, 0.1875, 0.25, 0.375, 0.5, 0.75, 1.0]
   d.num_workers = 2
   d.seed = 0
   # Synthetic world (used when name == "synthetic").
@@ -79,6 +82,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.max_sweeps = 3
     d.max_points = 40_000
     d.max_voxels = 9_216          # measured: <= 8,225 voxels per augmented demo sample (2 epochs x 90)
+    d.capacity_buckets = [0.75, 1.0]  # 6,912 holds most demo batches (per-sample max 6,083 in epoch 0): one compile
     d.max_boxes = 48
     d.augment.fade_epochs = 1
     d.augment.sample_groups = {k: 1 for k in d.augment.sample_groups}
@@ -88,6 +92,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.max_points = 8_000
     d.max_voxels = 2_048
     d.max_boxes = 16
+    d.capacity_buckets = []       # one static shape: the tests compile each step once
     d.synthetic.scenes = 2
     d.synthetic.samples_per_scene = 3
     d.synthetic.val_scenes = 1
@@ -157,6 +162,7 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
   b.expand = 2
   b.drop_path = 0.2
   b.scan_method = "auto"
+  b.stack_directions = True         # a LIONLayer's x / y passes as one nn.scan (one compiled MambaBlock)
   # Static capacities: LION-block level l (after l internal merges) holds ceil(N * coarse_capacity**l)
   # voxels; backbone stages keep N. Real voxels that lose their slot are counted ("dropped_voxels").
   b.coarse_capacity = 0.5

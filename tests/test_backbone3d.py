@@ -103,7 +103,8 @@ def test_lion_layer_matches_direct_mamba_on_sorted_sequences():
   c = np.asarray(v.coords)
   m = np.asarray(v.mask)
   feats = np.asarray(v.features).copy()
-  for d, name in (("x", "mamba_x0"), ("y", "mamba_y1")):
+  for i, d in enumerate(("x", "y")):
+    direction_params = jax.tree.map(lambda a, i=i: a[i], params["mamba"]["block"])
     seqs, srts = [], []
     for b in range(2):
       rows = np.flatnonzero(m & (c[:, 0] == b))
@@ -112,13 +113,37 @@ def test_lion_layer_matches_direct_mamba_on_sorted_sequences():
       srt = rows[order]
       seqs.append(feats[srt][np.arange(g) % len(srt)])
       srts.append(srt)
-    res = np.asarray(ref_fn(params[name], jnp.asarray(np.stack(seqs))))
+    res = np.asarray(ref_fn(direction_params, jnp.asarray(np.stack(seqs))))
     new = feats.copy()
     for b, srt in enumerate(srts):
       new[srt] = res[b, :len(srt)]
     feats = new
   np.testing.assert_allclose(np.asarray(out.features)[m], feats[m], atol=3e-5, rtol=1e-4)
   assert np.all(np.asarray(out.features)[~m] == 0)
+
+
+def test_lion_layer_stacked_directions_equal_one_block_per_direction():
+  """The nn.scan over directions is the same math as one MambaBlock per direction: with the
+  per-direction parameters stacked, outputs and parameter gradients agree."""
+  v = random_voxels(3, n_per_sample=(40, 25), capacity=96, channels=8)
+  kw = dict(shift=True, d_state=4, drop_path=0.0)
+  plain = LIONLayer(8, (8, 8, 4), 16, stack_directions=False, **kw)
+  stacked = LIONLayer(8, (8, 8, 4), 16, stack_directions=True, **kw)
+  p_plain = plain.init(jax.random.PRNGKey(0), v, False)["params"]
+  p_stacked = {"mamba": {"block": jax.tree.map(lambda a, b: jnp.stack([a, b]), p_plain["mamba_x0"],
+                                               p_plain["mamba_y1"])}}
+  assert jax.tree.structure(p_stacked) == jax.tree.structure(
+      stacked.init(jax.random.PRNGKey(0), v, False)["params"])
+
+  def loss(layer, p):
+    return jnp.sum(jnp.sin(layer.apply({"params": p}, v, True).features))
+
+  l_plain, g_plain = jax.jit(jax.value_and_grad(lambda p: loss(plain, p)))(p_plain)
+  l_stacked, g_stacked = jax.jit(jax.value_and_grad(lambda p: loss(stacked, p)))(p_stacked)
+  np.testing.assert_allclose(float(l_stacked), float(l_plain), rtol=1e-5)
+  g_ref = jax.tree.map(lambda a, b: jnp.stack([a, b]), g_plain["mamba_x0"], g_plain["mamba_y1"])
+  for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_stacked["mamba"]["block"])):
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6)
 
 
 def test_position_embedding_formula():

@@ -186,7 +186,8 @@ _SPARSE_CONV_OWNERS = ("PatchMerging3D", "ShallowBranch", "SubMConvBNReLU", "Str
 
 
 def count_activations(model: Any, variables: Any, batch: Mapping[str, Any]) -> jax.Array:
-  """Activations of one inference pass: the output elements of every conv / linear layer
+  """Activations of one inference pass (of a model without `nn.scan`-stacked layers, e.g.
+  config.model.backbone3d.stack_directions = False): the output elements of every conv / linear layer
   (SparseKD / fvcore count outputs of conv, linear and matmul layers, not of norms or pointwise
   ops). Rows of sparse voxel arrays, grouped Mamba sequences and point arrays are counted only
   where valid (their mask); dense BEV maps and head queries are counted in full. The selective
@@ -262,13 +263,19 @@ def time_fn(fn, args, runs: int, warmup: int) -> List[float]:
 
 def frame_batch(config: Any, points: Optional[np.ndarray]) -> Dict[str, np.ndarray]:
   """Batch of one frame at the config's geometry (a synthetic frame when points is None).
-  V is config.data.max_voxels, raised to the frame's voxel count when that is larger (no drops)."""
+
+  V is the smallest capacity bucket (`config.data.capacity_buckets`, data/buckets.py) that holds the
+  frame's voxels, or config.data.max_voxels when bucketing is off; raised to the frame's voxel
+  count (a multiple of 1024) when that is larger, so no voxel is dropped."""
+  from mambakd_jax.data import buckets
   if points is None:
     points = synthetic_frame(config)
   points = np.asarray(points, np.float32)
   r = voxelize(points[:, :3], config.data.point_cloud_range, config.data.voxel_size, len(points))
   nvox = int(r.mask.sum())
-  v = max(int(config.data.max_voxels), -(-nvox // 1024) * 1024)
+  ladders = buckets.ladders_from_config(config.data)
+  v = int(config.data.max_voxels) if ladders is None else buckets.rung_for(nvox, ladders[0])
+  v = max(v, -(-nvox // 1024) * 1024)
   return make_point_batch([points], config, max_points=len(points), max_voxels=v)
 
 
@@ -284,7 +291,13 @@ def measure_complexity(config: Any, points: Optional[np.ndarray] = None, runs: i
   params = count_params(config)
   variables = init_detector(config, jax.random.PRNGKey(0), batch)
   model = build_detector(config)
-  acts = jax.jit(lambda v, b: count_activations(model, v, b))(variables, jb)
+  # Activations are counted per module call, so on the layout with one MambaBlock per direction
+  # (an nn.scan traces its body once; the parameter values do not change the count).
+  flat = config.copy_and_resolve_references()
+  flat.model.backbone3d.stack_directions = False
+  flat_model = build_detector(flat)
+  flat_vars = init_detector(flat, jax.random.PRNGKey(0), batch)
+  acts = jax.jit(lambda v, b: count_activations(flat_model, v, b))(flat_vars, jb)
   fwd = jax.jit(lambda v, b: model.apply(v, b, train=False).head)
   times = time_fn(fwd, (variables, jb), runs, warmup)
   return {

@@ -28,6 +28,7 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 
 from mambakd_jax.data import augment as aug
+from mambakd_jax.data import buckets
 from mambakd_jax.data import custom as custom_fmt
 from mambakd_jax.data import gt_database as gtdb
 from mambakd_jax.data import nuscenes as nu
@@ -127,6 +128,7 @@ class Dataset:
     self.stats = collections.Counter()
     self._pool: Optional[cf.ThreadPoolExecutor] = None   # per-sample threads of get_batch
     self._lock = threading.Lock()
+    self._ladders = buckets.ladders_from_config(data_cfg)  # None: one static shape
 
   # ---- samples ---------------------------------------------------------------------------
   def __len__(self) -> int:
@@ -254,7 +256,30 @@ class Dataset:
       items = list(self._pool.map(lambda i: self.get_item(i, epoch), idx))
     else:
       items = [self.get_item(i, epoch) for i in idx]
-    return {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
+    return self.stack(items)
+
+  def stack(self, items: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+    """Static-shape samples -> one batch, cut to its capacity bucket (data/buckets.py): per batch
+    when training; for an evaluation split one rung for the whole split (the smallest that holds
+    its largest sample), so evaluating compiles one shape."""
+    batch = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
+    if self._ladders is not None:
+      batch = buckets.bucket_batch(batch, *(self._ladders if self.train else self._split_ladders()))
+    return batch
+
+  def _split_ladders(self):
+    """One-rung ladders holding every (unaugmented) sample of this split; computed once."""
+    with self._lock:
+      if getattr(self, "_split_rungs", None) is None:
+        vr, pr = self._ladders
+        nv = np_ = 0
+        for i in range(len(self)):
+          it = self.get_item(i, 0, augment=False)
+          nv = max(nv, int(np.count_nonzero(it["voxel_mask"])))
+          np_ = max(np_, int(np.flatnonzero(it["point_mask"])[-1]) + 1 if it["point_mask"].any() else 0)
+        k = max(buckets.rung_index(nv, vr), buckets.rung_index(np_, pr))
+        self._split_rungs = ((vr[k],), (pr[k],))
+      return self._split_rungs
 
   def __getstate__(self):
     """Picklable (for grain's worker processes): drops the thread pool and lock."""
@@ -396,11 +421,9 @@ class BatchIterator:
     idx, marked = self._plan(epoch, step)
     if self.force_eval:
       items = [self.ds.get_item(int(i), 0, augment=False) for i in idx]
-      batch = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
     else:
       items = [self.ds.get_item(int(i), epoch) for i in idx]
-      batch = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
-    return batch, marked
+    return self.ds.stack(items), marked
 
   def _fill(self) -> None:
     if self.num_workers > 0 and self._pool is None:

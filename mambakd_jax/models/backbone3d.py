@@ -78,6 +78,19 @@ def lion_layouts(voxels: SparseVoxels, window_shape: Sequence[int], group_size: 
   return tuple(out)
 
 
+class _DirectionPass(nn.Module):
+  """One direction of a LIONLayer: gather the window groups, MambaBlock, scatter back."""
+
+  mamba: Dict
+  deterministic: bool
+
+  @nn.compact
+  def __call__(self, feats: jax.Array, layout) -> Tuple[jax.Array, None]:
+    grouped = win_ops.gather_groups(feats, layout)
+    out = MambaBlock(**self.mamba, name="block")(grouped, layout.win_mask, self.deterministic)
+    return win_ops.scatter_groups(out, layout, jnp.zeros_like(feats)), None
+
+
 class LIONLayer(nn.Module):
   """One Mamba layer (Fig. 2b): a MambaBlock per direction over LION's window groups.
 
@@ -88,6 +101,10 @@ class LIONLayer(nn.Module):
     directions: sequence of "x" / "y".
     shift: shift windows by W // 2.
     d_state, d_conv, expand, drop_path, scan_method: MambaBlock settings.
+    stack_directions: run the direction passes as one `nn.scan` over stacked parameters (params
+      "mamba/block/...", leading axis = direction): the same math, one compiled MambaBlock per
+      layer instead of one per direction (smaller executables, faster compiles). False: one
+      MambaBlock per direction ("mamba_x0", "mamba_y1", ...).
   __call__(voxels (N, C), train) -> voxels (N, C); padded rows stay zero.
   """
 
@@ -101,6 +118,7 @@ class LIONLayer(nn.Module):
   expand: int = 2
   drop_path: float = 0.2
   scan_method: str = "auto"
+  stack_directions: bool = True
 
   @nn.compact
   def __call__(self, voxels: SparseVoxels, train: bool, layouts: Optional[Tuple] = None) -> SparseVoxels:
@@ -113,11 +131,17 @@ class LIONLayer(nn.Module):
       layouts = lion_layouts(voxels, self.window_shape, self.group_size, self.directions, self.shift)
     if len(layouts) != len(self.directions):
       raise ValueError(f"LIONLayer got {len(layouts)} layouts for directions {tuple(self.directions)}")
+    mk = dict(d_model=self.dim, d_state=self.d_state, d_conv=self.d_conv, expand=self.expand,
+              drop_path=self.drop_path, scan_method=self.scan_method)
+    if self.stack_directions and len(layouts) > 1:
+      stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *layouts)
+      passes = nn.scan(_DirectionPass, variable_axes={"params": 0},
+                       split_rngs={"params": True, "dropout": True}, in_axes=0, length=len(layouts))
+      feats, _ = passes(mk, not train, name="mamba")(feats, stacked)
+      return voxels.with_features(feats)
     for i, (d, layout) in enumerate(zip(self.directions, layouts)):
       grouped = win_ops.gather_groups(feats, layout)
-      out = MambaBlock(d_model=self.dim, d_state=self.d_state, d_conv=self.d_conv, expand=self.expand,
-                       drop_path=self.drop_path, scan_method=self.scan_method,
-                       name=f"mamba_{d}{i}")(grouped, layout.win_mask, not train)
+      out = MambaBlock(**mk, name=f"mamba_{d}{i}")(grouped, layout.win_mask, not train)
       feats = win_ops.scatter_groups(out, layout, jnp.zeros_like(feats))
     return voxels.with_features(feats)
 
@@ -148,8 +172,10 @@ class PositionEmbeddingLearned(nn.Module):
 
 
 def _mamba_kwargs(cfg) -> Dict:
+  """LIONLayer settings from config.model.backbone3d."""
   return dict(d_state=int(cfg.d_state), d_conv=int(cfg.d_conv), expand=int(cfg.expand),
-              drop_path=float(cfg.drop_path), scan_method=str(cfg.scan_method))
+              drop_path=float(cfg.drop_path), scan_method=str(cfg.scan_method),
+              stack_directions=bool(cfg.get("stack_directions", True)))
 
 
 class LIONBlock(nn.Module):
