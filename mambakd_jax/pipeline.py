@@ -295,7 +295,9 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
       p_params = fast_init(lambda v, b, r: kd_step.init_projector(proj, s_fns.apply, v, b, r,
                                                                  spec.feature_source))(s_vars, ex, k_rng)
       return loop.create_state(config.train, s_vars, total, s_rng, {"projector": p_params})
-    fn = kd_step.make_distill_step(s_fns, t_fns, proj, spec, lr_fn)
+    fn = None  # two executables: the frozen teacher's forward and the student's KD step
+    t_fwd = kd_step.teacher_forward(t_fns)
+    on_outputs = kd_step.make_distill_step_on_outputs(s_fns, proj, spec, lr_fn)
   else:
     from mambakd_jax.distill import baselines
     kd = baselines.make_baseline(config)
@@ -317,7 +319,14 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
         label_kd_gt_iou=None if sk is None else sk.gt_iou_thresh)
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
-  step = sharding.jit_data_parallel(fn, mesh, num_replicated_args=2)
+  if fn is None:
+    t_fwd_jit = sharding.jit_data_parallel(t_fwd, mesh, num_replicated_args=1)
+    kd_jit = sharding.jit_data_parallel(on_outputs, mesh, num_replicated_args=2)
+
+    def step(state, teacher_variables, batch):
+      return kd_jit(state, t_fwd_jit(teacher_variables, batch), batch)
+  else:
+    step = sharding.jit_data_parallel(fn, mesh, num_replicated_args=2)
   res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
                       step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, step_args=(teacher_variables,),
                       eval_fn=_eval_fn(config, s_fns, val_ds, workdir, "distill"), desc="distill")

@@ -187,6 +187,19 @@ def test_mamba_projector_step():
   assert _changed(new.params["projector"], state.params["projector"])
 
 
+def test_two_executables_equal_one(setup_conv):
+  """The pipeline jits the teacher forward and the student's KD step separately: the same update
+  as the one-function step."""
+  from mambakd_jax.distill.step import make_distill_step_on_outputs, teacher_forward
+  cfg, spec, teacher, student, proj, t_vars, state, batch, step = setup_conv
+  one_state, one_m = step(state, t_vars, batch)
+  t_out = jax.jit(teacher_forward(teacher))(t_vars, batch)
+  two_state, two_m = jax.jit(make_distill_step_on_outputs(student, proj, spec))(state, t_out, batch)
+  for a, b in zip(jax.tree.leaves(one_state.params), jax.tree.leaves(two_state.params)):
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(float(two_m["loss"]), float(one_m["loss"]), rtol=1e-6)
+
+
 def test_total_loss_composition(setup_conv):
   cfg, spec, teacher, student, proj, t_vars, state, batch, step = setup_conv
   _, m = step(state, t_vars, batch)

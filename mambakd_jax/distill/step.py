@@ -106,13 +106,24 @@ def init_projector(projector, student_apply: Callable, student_variables, batch,
   return projector.init({"params": rng, "dropout": rng}, select_level(out, feature_source), False)["params"]
 
 
-def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
-                      lr_fn: Optional[Callable] = None) -> Callable:
-  """distill_step(student_state, teacher_variables, batch) -> (student_state, metrics); jit it."""
+def teacher_forward(teacher_fns) -> Callable:
+  """teacher_forward(teacher_variables, batch) -> the frozen teacher's DetectorOutput (eval mode,
+  gradients stopped). Jit it on its own: the KD step then compiles only the student's side."""
 
-  def distill_step(state: TrainState, teacher_variables, batch: Dict[str, jax.Array]):
+  def fwd(teacher_variables, batch: Dict[str, jax.Array]) -> DetectorOutput:
+    t_out, _ = teacher_fns.apply(teacher_variables, batch, False, None)
+    return jax.tree.map(jax.lax.stop_gradient, t_out)
+
+  return fwd
+
+
+def make_distill_step_on_outputs(student_fns, projector, spec: DistillSpec,
+                                 lr_fn: Optional[Callable] = None) -> Callable:
+  """step(student_state, teacher_out, batch) -> (student_state, metrics), with `teacher_out` from
+  `teacher_forward` on the same batch; jit it."""
+
+  def step(state: TrainState, t_out: DetectorOutput, batch: Dict[str, jax.Array]):
     rng, step_rng = jax.random.split(state.rng)
-    t_out, _ = teacher_fns.apply(teacher_variables, batch, False, step_rng)
     t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
     p_rng = jax.random.fold_in(step_rng, 101)
 
@@ -134,6 +145,20 @@ def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
     if lr_fn is not None:
       metrics["lr"] = lr_fn(state.step)
     return new, metrics
+
+  return step
+
+
+def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
+                      lr_fn: Optional[Callable] = None) -> Callable:
+  """distill_step(student_state, teacher_variables, batch) -> (student_state, metrics): the teacher
+  forward and the student step in one function (one executable when jitted). The training
+  pipeline jits the two halves separately (`teacher_forward`, `make_distill_step_on_outputs`)."""
+  fwd = teacher_forward(teacher_fns)
+  on_outputs = make_distill_step_on_outputs(student_fns, projector, spec, lr_fn)
+
+  def distill_step(state: TrainState, teacher_variables, batch: Dict[str, jax.Array]):
+    return on_outputs(state, fwd(teacher_variables, batch), batch)
 
   return distill_step
 
