@@ -19,7 +19,9 @@ Every mode prints its machine-readable result as one JSON line on stdout (logs g
 in the inputs (flags, config keys, files, checkpoints) print one line `error: ...` on stderr and exit
 with status 2; MAMBAKD_TRACEBACK=1 shows the traceback instead.
 Environment: MAMBAKD_XLA_CACHE (persistent compilation cache dir, "" = off), MAMBAKD_NO_PROGRESS=1
-(no progress bars).
+(no progress bars); JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID (or a SLURM / Open MPI
+launch) run it as one process of a multi-process job (README "Multi-host"; `python -m
+mambakd_jax.launch --processes N -- ...` starts N on this machine).
 
 Where a mode finds its model: `train` trains the config's detector in <workdir>/train; `distill` uses
 the teacher of config.teacher.ckpt or <workdir>/teacher (training it first when absent) and distils into
@@ -373,6 +375,9 @@ def main(argv) -> None:
 
 def _run(config, workdir: str, mode: str) -> None:
   enable_compilation_cache()
+  # Every mode joins a multi-process job the environment describes (before any device is touched).
+  from mambakd_jax.train.sharding import maybe_initialize_distributed
+  maybe_initialize_distributed()
   if mode == "params":
     result = mode_params(config)
   elif mode == "complexity":

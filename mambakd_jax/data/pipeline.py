@@ -21,7 +21,9 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import threading
+import time
 import warnings
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -53,29 +55,104 @@ def _synthetic_meta(s) -> Dict[str, Any]:
           "range_m": float(s.range_m), "objects_per_scene": int(_cfg_get(s, "objects_per_scene", 24))}
 
 
-def ensure_synthetic_root(data_cfg, workdir: str, progress: bool = True) -> Tuple[str, str]:
-  """Returns (dataroot, version) of the synthetic set, generating it when absent or stale."""
-  root = data_cfg.root or os.path.join(workdir, "data")
+_LOCK_POLL_S = 0.2
+LOCK_TIMEOUT_ENV = "MAMBAKD_DATA_LOCK_TIMEOUT"   # seconds to wait for another host's generation
+
+
+def _synthetic_ready(root: str, want: Dict[str, Any]) -> Tuple[bool, Optional[Dict[str, Any]]]:
+  """(complete and generated with `want`, the meta found or None)."""
   meta_p = os.path.join(root, "synthetic_meta.json")
-  want = _synthetic_meta(data_cfg.synthetic)
   have = None
   if os.path.isfile(meta_p):
-    with open(meta_p) as f:
-      have = json.load(f)
+    try:
+      with open(meta_p) as f:
+        have = json.load(f)
+    except (OSError, ValueError):
+      have = None
   ok = have is not None and all(have.get(k) == v for k, v in want.items()) and os.path.isfile(
       os.path.join(root, synthetic.VERSION, "scene.json"))
+  return ok, have
+
+
+def _lock_owner_gone(lock: str) -> bool:
+  """True when `lock` was taken by a process of this host that no longer runs."""
+  try:
+    with open(lock) as f:
+      host, pid = f.read().split()[:2]
+    if host != socket.gethostname():
+      return False
+    os.kill(int(pid), 0)
+  except ProcessLookupError:
+    return True
+  except (OSError, ValueError):   # unreadable (being written) or not ours to signal: still held
+    return False
+  return False
+
+
+def _generate_locked(data_cfg, root: str, want: Dict[str, Any], progress: bool) -> None:
+  """Generates the synthetic set into `root` unless another process does (or did): the process that
+  creates `<root>.lock` first generates, the others wait until the dataroot is complete. A lock left
+  by a dead process of this host is taken over; one of another host is waited for up to
+  MAMBAKD_DATA_LOCK_TIMEOUT seconds (default 3600)."""
+  lock = f"{root}.lock"
+  timeout = float(os.environ.get(LOCK_TIMEOUT_ENV, "3600"))
+  deadline = time.monotonic() + timeout
+  os.makedirs(os.path.dirname(os.path.abspath(root)) or ".", exist_ok=True)
+  while True:
+    if _synthetic_ready(root, want)[0]:
+      return
+    try:
+      fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+      if _lock_owner_gone(lock):
+        try:
+          os.remove(lock)
+        except FileNotFoundError:
+          pass
+        continue
+      if time.monotonic() > deadline:
+        raise TimeoutError(f"waited {timeout:.0f}s for another process to generate {root} (lock {lock}); "
+                           f"delete the lock if no process is generating it") from None
+      time.sleep(_LOCK_POLL_S)
+      continue
+    try:
+      os.write(fd, f"{socket.gethostname()} {os.getpid()}\n".encode())
+      os.close(fd)
+      if _synthetic_ready(root, want)[0]:   # finished while we were taking the lock
+        return
+      # Generate next to the target and rename, so no reader ever sees a half-written dataroot
+      # (table paths are relative to the dataroot); a stale one is moved aside first, then deleted.
+      tmp = f"{root}.tmp-{os.getpid()}"
+      shutil.rmtree(tmp, ignore_errors=True)
+      synthetic.generate_from_config(data_cfg, tmp, progress=progress)
+      old = None
+      if os.path.exists(root):
+        old = f"{root}.old-{os.getpid()}"
+        os.replace(root, old)
+      os.replace(tmp, root)
+      if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+      try:
+        os.remove(lock)
+      except FileNotFoundError:
+        pass
+    return
+
+
+def ensure_synthetic_root(data_cfg, workdir: str, progress: bool = True) -> Tuple[str, str]:
+  """Returns (dataroot, version) of the synthetic set, generating it when absent or stale.
+
+  Safe for several processes sharing the workdir (one generates, the others wait: `_generate_locked`).
+  """
+  root = data_cfg.root or os.path.join(workdir, "data")
+  want = _synthetic_meta(data_cfg.synthetic)
+  ok, have = _synthetic_ready(root, want)
   if not ok:
     if data_cfg.root and have is not None:
       raise ValueError(f"synthetic dataroot {root} was generated with {have}, but the config asks for "
                        f"{want}; point config.data.root elsewhere or delete it")
-    # Generate next to the target and rename, so a concurrent or interrupted run never sees a
-    # half-written dataroot (table paths are relative to the dataroot).
-    tmp = f"{root}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    synthetic.generate_from_config(data_cfg, tmp, progress=progress)
-    if os.path.exists(root):
-      shutil.rmtree(root)
-    os.replace(tmp, root)
+    _generate_locked(data_cfg, root, want, progress)
   with open(os.path.join(root, "splits.json")) as f:
     splits = json.load(f)
   if int(data_cfg.synthetic.val_scenes) > 0 and not splits.get("val"):

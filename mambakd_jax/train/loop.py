@@ -125,6 +125,13 @@ class StepSampler:
 
   Wraps a dataset with `__len__` and `get_batch(indices, epoch, rng) -> batch dict` (data/pipeline.py).
   drop_remainder semantics: steps_per_epoch = len // batch_size.
+
+  Several processes: `rows` = [start, stop) of each global batch that this process loads (run_loop
+  sets it from the mesh). `share(step)` loads only those samples; `finish` turns the share into the
+  host batch. A dataset with capacity buckets (`_ladders` and `get_item`, data/pipeline.py) is cut
+  after the processes agree on the rung (the largest one any share needs, i.e. the rung of the whole
+  global batch), so every process passes the same shapes and the global batch equals the
+  one-process batch.
   """
 
   def __init__(self, dataset, batch_size: int, seed: int = 0, shuffle: bool = True):
@@ -140,6 +147,8 @@ class StepSampler:
       raise ValueError(f"dataset has {self.num_samples} samples, fewer than one batch of {batch_size}")
     self._perm_cache: Dict[int, np.ndarray] = {}
     self.next_step = 0
+    self.rows = (0, self.batch_size)
+    self._item_pool: Optional[cf.ThreadPoolExecutor] = None
 
   def indices(self, step: int) -> Tuple[int, np.ndarray]:
     epoch, pos = divmod(int(step), self.steps_per_epoch)
@@ -150,9 +159,50 @@ class StepSampler:
     return epoch, perm[pos * self.batch_size:(pos + 1) * self.batch_size]
 
   def batch(self, step: int) -> Tuple[int, Dict[str, np.ndarray]]:
+    """The whole global batch of `step` (whatever `rows` is)."""
     epoch, idx = self.indices(step)
     rng = np.random.default_rng([self.seed, epoch, int(step)])
     return epoch, self.dataset.get_batch(idx, epoch, rng)
+
+  def share(self, step: int) -> Tuple[int, Any]:
+    """This process's rows of the batch of `step`, for `finish` (host work only: any thread)."""
+    if tuple(self.rows) == (0, self.batch_size):
+      return self.batch(step)
+    epoch, idx = self.indices(step)
+    local = idx[self.rows[0]:self.rows[1]]
+    rng = np.random.default_rng([self.seed, epoch, int(step)])
+    ladders = getattr(self.dataset, "_ladders", None)
+    if ladders is None or not hasattr(self.dataset, "get_item"):
+      return epoch, self.dataset.get_batch(local, epoch, rng)
+    from mambakd_jax.data import buckets  # pylint: disable=g-import-not-at-top
+    from mambakd_jax.data.batch import BATCH_KEYS  # pylint: disable=g-import-not-at-top
+    workers = int(getattr(getattr(self.dataset, "cfg", None), "num_workers", 0) or 0)
+    if workers > 1 and len(local) > 1:
+      if self._item_pool is None:
+        self._item_pool = cf.ThreadPoolExecutor(workers, thread_name_prefix="mambakd-share")
+      items = list(self._item_pool.map(lambda i: self.dataset.get_item(int(i), epoch), local))
+    else:
+      items = [self.dataset.get_item(int(i), epoch) for i in local]
+    full = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
+    own = buckets.bucket_batch(full, *ladders)   # the rung this share alone needs
+    shape = (own["voxel_coords"].shape[1], own["points"].shape[1])
+    rung = next((i for i, vp in enumerate(zip(*ladders)) if tuple(vp) == shape), len(ladders[0]) - 1)
+    return epoch, _UncutShare(full, ladders, rung)
+
+  def finish(self, part: Any, agree: Callable[[int], int]) -> Dict[str, np.ndarray]:
+    """The host batch of a `share`. `agree(rung) -> the largest rung of all processes` is a collective:
+    call `finish` in the same order in every process (run_loop: on its main thread, once per step)."""
+    if not isinstance(part, _UncutShare):
+      return part
+    from mambakd_jax.data import buckets  # pylint: disable=g-import-not-at-top
+    i = int(agree(part.rung))
+    vr, pr = part.ladders
+    return buckets.bucket_batch(part.batch, vr[i:], pr[i:])   # rung i: its own rung is <= i
+
+  def close(self) -> None:
+    if self._item_pool is not None:
+      self._item_pool.shutdown(wait=True)
+      self._item_pool = None
 
   def get_state(self) -> Dict[str, int]:
     return {"next_step": self.next_step, "seed": self.seed, "steps_per_epoch": self.steps_per_epoch,
@@ -164,6 +214,14 @@ class StepSampler:
         raise ValueError(f"checkpoint data-iterator {k}={st[k]} differs from this run's {getattr(self, k)}; "
                          "the dataset or batch size changed since the checkpoint was written")
     self.next_step = int(st["next_step"])
+
+
+@dataclasses.dataclass
+class _UncutShare:
+  """A process's share of a bucketed batch before the cut: full-capacity arrays and its own rung."""
+  batch: Dict[str, np.ndarray]
+  ladders: Tuple[Sequence[int], Sequence[int]]
+  rung: int
 
 
 # Keys that do not change what a run computes (bookkeeping, parallelism, paths).
@@ -353,10 +411,13 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
 
   ds_stats = getattr(sampler.dataset, "stats", None)
 
+  # Every process loads only its rows of each global batch (all of it in a single process).
+  sampler.rows = sharding.process_rows(mesh, sampler.batch_size)
+
   def load(s: int):
-    """The batch of step `s` and the dataset's truncation counts it added."""
+    """This process's share of the batch of step `s` and the dataset's truncation counts it added."""
     before = dict(ds_stats) if ds_stats is not None else {}
-    epoch, b = sampler.batch(s)
+    epoch, b = sampler.share(s)
     after = dict(ds_stats) if ds_stats is not None else {}
     return epoch, b, {k: v - before.get(k, 0) for k, v in after.items() if v != before.get(k, 0)}
 
@@ -366,9 +427,10 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
   pending = pool.submit(load, start) if start < total_steps else None
   try:
     for step in range(start, total_steps):
-      epoch, host_batch, trunc = pending.result()
+      epoch, part, trunc = pending.result()
       truncated.update(trunc)
       pending = pool.submit(load, step + 1) if step + 1 < total_steps else None
+      host_batch = sampler.finish(part, sharding.agree_max)   # main thread: same order everywhere
       batch = sharding.shard_batch(host_batch, mesh)
       state, metrics = step_fn(state, *step_args, batch)
       vals = tlog.scalars(jax.device_get(metrics))
@@ -409,6 +471,7 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
     if pending is not None:
       pending.cancel()
     pool.shutdown(wait=True)
+    sampler.close()
     bar.close()
     ckpt.close()
     logger.close()

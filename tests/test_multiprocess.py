@@ -1,0 +1,266 @@
+"""Two real processes on this machine (jax.distributed over 127.0.0.1, gloo CPU collectives) through
+`python -m mambakd_jax.launch`: plain training and distillation of a tiny stand-in detector
+(tests/test_distill_step.py) via `run_loop`, with capacity buckets; one process is killed mid-run
+and the job restarted. Reference: the same worker run as one process with the same global batch.
+
+Checked: each process loads only its own rows of every global batch; the processes agree on the
+bucket rung (the global batch's shapes equal the one-process run's at every step); the final
+parameters of both processes equal the one-process parameters; the restart resumes in every
+process from the same checkpoint; the checkpoints restore in a one-process reader.
+Every subprocess has a timeout; the launcher stops the job when one process fails.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TESTS = os.path.dirname(os.path.abspath(__file__))
+
+pytest.importorskip("mambakd_jax.data.buckets")
+
+N_SAMPLES = 12
+BATCH = 4
+STEPS = 6
+
+WORKER = textwrap.dedent("""
+    import json, os, signal, sys
+    import numpy as np
+    from mambakd_jax.train import sharding
+    sharding.maybe_initialize_distributed()
+    import jax
+    from test_distill_step import GRID, PCR, VOXEL, make_batch, standin_fns
+    from mambakd_jax.config import make_config
+    from mambakd_jax.data import buckets
+    from mambakd_jax.train import loop
+
+    out, workdir, steps, die = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+    pid, nproc = jax.process_index(), jax.process_count()
+    N, V = %(n)d, 48
+    SIZES = [44 if i %% 4 == 0 else 26 for i in range(N)]   # real voxels: rung 48 or rung 32
+
+    class Samples:
+      # Per-index deterministic samples, cut to capacity buckets like data/pipeline.Dataset.
+      def __init__(self):
+        self._ladders = ((32, V), (8, 8))
+        self.loads = []
+      def __len__(self):
+        return N
+      def get_item(self, i, epoch):
+        self.loads.append(int(i))
+        if die == f"{pid}:{len(self.loads)}":
+          os.kill(os.getpid(), signal.SIGKILL)
+        b = {k: v[0] for k, v in make_batch(1000 * epoch + int(i), b=1, v=V).items()}
+        rng = np.random.default_rng([epoch, int(i)])
+        n = SIZES[int(i)]
+        flat = rng.choice(int(np.prod(GRID)), size=n, replace=False)
+        b["voxel_coords"][:] = 0
+        b["voxel_coords"][:n] = np.stack(np.unravel_index(flat, GRID), -1)
+        b["voxel_mask"][:] = np.arange(V) < n
+        return b
+      def get_batch(self, idx, epoch, rng):
+        items = [self.get_item(i, epoch) for i in idx]
+        return buckets.bucket_batch({k: np.stack([it[k] for it in items]) for k in items[0]}, *self._ladders)
+
+    cfg = make_config("tiny")
+    cfg.train.lr = 0.01
+    cfg.train.ckpt_every_steps = 1
+    cfg.train.keep_checkpoints = 20
+    mesh = sharding.make_mesh(("data",))
+    ex = make_batch(0, b=1, v=V)
+    ds = Samples()
+    report = {"process": pid, "processes": nproc, "devices": jax.device_count()}
+
+    def traced(step, key):
+      shapes = report.setdefault(key + "_shapes", [])
+      def fn(*args):
+        shapes.append(int(args[-1]["voxel_coords"].shape[1]))
+        assert args[-1]["voxel_coords"].shape[0] == %(batch)d
+        return step(*args)
+      return fn
+
+    def finish(key, res):
+      params = jax.device_get(res.state.params)
+      leaves = jax.tree_util.tree_leaves_with_path(params)
+      np.savez(os.path.join(out, f"{key}_p{pid}.npz"), **{jax.tree_util.keystr(k): np.asarray(v) for k, v in leaves})
+      report[key] = {"resumed_from": res.resumed_from, "steps_run": res.steps_run,
+                     "loss": float(res.last_metrics["loss"])}
+
+    # Plain training.
+    fns = standin_fns(8)
+    sampler = loop.StepSampler(ds, batch_size=%(batch)d, seed=5)
+    def make_state():
+      return loop.create_state(cfg.train, fns.init(jax.random.PRNGKey(0), ex), steps, jax.random.PRNGKey(1))
+    step = sharding.jit_data_parallel(loop.make_train_step(fns, loop.lr_schedule(cfg.train, steps)), mesh)
+    res = loop.run_loop(workdir=os.path.join(workdir, "train"), train_config=cfg.train, state=None,
+                        make_state=make_state, step_fn=traced(step, "train"), sampler=sampler,
+                        total_steps=steps, mesh=mesh, desc="train", progress=False)
+    report["train_loads"] = list(ds.loads)
+    finish("train", res)
+
+    # Distillation (the paper's KD step) from a stand-in teacher.
+    from mambakd_jax.distill import projectors
+    from mambakd_jax.distill.step import DistillSpec, init_projector, make_distill_step
+    ds.loads = []
+    spec = DistillSpec(box_aware=True, voxel_size=VOXEL, point_cloud_range=PCR, head_stride=1.0)
+    teacher, student = standin_fns(16), standin_fns(8)
+    t_vars = teacher.init(jax.random.PRNGKey(7), ex)
+    proj = projectors.make_projector("conv1x1", 16, cfg.model)
+    def make_kd_state():
+      s_vars = student.init(jax.random.PRNGKey(2), ex)
+      p = init_projector(proj, student.apply, s_vars, ex, jax.random.PRNGKey(3))
+      return loop.create_state(cfg.train, s_vars, steps, jax.random.PRNGKey(4), {"projector": p})
+    kd = sharding.jit_data_parallel(make_distill_step(student, teacher, proj, spec,
+                                                      loop.lr_schedule(cfg.train, steps)), mesh,
+                                    num_replicated_args=2)
+    sampler = loop.StepSampler(ds, batch_size=%(batch)d, seed=6)
+    res = loop.run_loop(workdir=os.path.join(workdir, "distill"), train_config=cfg.train, state=None,
+                        make_state=make_kd_state, step_fn=traced(kd, "distill"), sampler=sampler,
+                        total_steps=steps, mesh=mesh, step_args=(t_vars,), desc="distill", progress=False)
+    report["distill_loads"] = list(ds.loads)
+    finish("distill", res)
+    with open(os.path.join(out, f"report_p{pid}.json"), "w") as f:
+      json.dump(report, f)
+""") % {"n": N_SAMPLES, "batch": BATCH}
+
+
+def _env():
+  env = dict(os.environ)
+  env["JAX_PLATFORMS"] = "cpu"
+  env["MAMBAKD_NO_PROGRESS"] = "1"
+  env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+  env["PYTHONPATH"] = os.pathsep.join([ROOT, TESTS, env.get("PYTHONPATH", "")])
+  return env
+
+
+def _launch(tmp_path, name, processes, workdir, die="", timeout=240):
+  out = tmp_path / name
+  out.mkdir()
+  script = tmp_path / "worker.py"
+  script.write_text(WORKER)
+  cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", str(processes), "--timeout",
+         str(timeout - 20), "--grace", "5", "--script", str(script), "--", str(out), str(workdir),
+         str(STEPS), die]
+  r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
+  return r, out
+
+
+def _report(out, pid):
+  with open(out / f"report_p{pid}.json") as f:
+    return json.load(f)
+
+
+def _params(out, key, pid):
+  return dict(np.load(out / f"{key}_p{pid}.npz"))
+
+
+def _expected_shares(seed, processes):
+  """Per process: the sample indices it must load over the run (StepSampler's order, its rows)."""
+  from mambakd_jax.train.loop import StepSampler
+
+  class Len:
+    def __len__(self):
+      return N_SAMPLES
+  s = StepSampler(Len(), BATCH, seed=seed)
+  per = BATCH // processes
+  return [[int(i) for st in range(STEPS) for i in s.indices(st)[1][p * per:(p + 1) * per]]
+          for p in range(processes)], [s.indices(st)[1] for st in range(STEPS)]
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+  tmp = tmp_path_factory.mktemp("mp_ref")
+  r, out = _launch(tmp, "one", 1, tmp / "wd")
+  assert r.returncode == 0, r.stderr[-4000:]
+  return out
+
+
+@pytest.mark.slow
+def test_two_processes_killed_and_restarted_match_one_process(tmp_path, reference):
+  wd = tmp_path / "wd"
+  # Process 1 kills itself (SIGKILL) while loading its share of step 3: the launcher stops process 0.
+  r, _ = _launch(tmp_path, "killed", 2, wd, die="1:7")
+  assert r.returncode == 128 + signal.SIGKILL, (r.returncode, r.stderr[-4000:])
+  ckpts = sorted(int(d) for d in os.listdir(wd / "train" / "checkpoints") if d.isdigit())
+  assert ckpts and max(ckpts) < STEPS, ckpts
+  # Restart both: they resume from the same (newest) checkpoint and finish.
+  r, out = _launch(tmp_path, "resumed", 2, wd)
+  assert r.returncode == 0, r.stderr[-4000:]
+  reps = [_report(out, p) for p in range(2)]
+  ref = _report(reference, 0)
+  assert [rp["processes"] for rp in reps] == [2, 2] and ref["processes"] == 1
+  assert reps[0]["train"]["resumed_from"] == reps[1]["train"]["resumed_from"]
+  start = reps[0]["train"]["resumed_from"]
+  assert start is not None and start in ckpts and start >= 1, (start, ckpts)
+  assert reps[0]["train"]["steps_run"] == STEPS - start
+  # Each process loaded exactly its rows of the remaining global batches, nothing else.
+  for key, seed in (("train", 5), ("distill", 6)):
+    shares, batches = _expected_shares(seed, 2)
+    first = start if key == "train" else 0
+    per = (BATCH // 2)
+    for p in range(2):
+      assert reps[p][f"{key}_loads"] == shares[p][first * per:], (key, p)
+    # Agreed rungs: the global batch has the one-process batch's shape at every step.
+    assert reps[0][f"{key}_shapes"] == reps[1][f"{key}_shapes"] == ref[f"{key}_shapes"][first:], key
+  # The shares needed different rungs in some step (so the agreement was exercised).
+  sizes = [44 if i % 4 == 0 else 26 for i in range(N_SAMPLES)]
+  _, batches = _expected_shares(5, 2)
+  assert any((max(sizes[i] for i in b[:2]) > 32) != (max(sizes[i] for i in b[2:]) > 32) for b in batches)
+  assert {32, 48} <= set(ref["train_shapes"]), ref["train_shapes"]   # batches were cut to both rungs
+  # Final parameters: both processes hold the one-process parameters.
+  for key in ("train", "distill"):
+    want = _params(reference, key, 0)
+    for p in range(2):
+      got = _params(out, key, p)
+      assert got.keys() == want.keys()
+      for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=2e-6, err_msg=f"{key} p{p} {k}")
+    np.testing.assert_allclose(reps[0][key]["loss"], ref[key]["loss"], rtol=1e-4)
+  # The 2-process checkpoints restore in a one-process reader.
+  from mambakd_jax.train.checkpoint import restore_variables
+  step, variables = restore_variables(str(wd / "train"))
+  assert step == STEPS
+  import jax
+  flat = {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(variables["params"])}
+  want = _params(reference, "train", 0)
+  assert set(flat) == set(want)
+  for k in want:
+    np.testing.assert_allclose(flat[k], want[k], rtol=2e-5, atol=2e-6, err_msg=k)
+
+
+def test_launcher_stops_the_job_when_one_process_fails(tmp_path):
+  """A process that exits with an error ends the job with its status; the others are stopped."""
+  script = tmp_path / "fail.py"
+  script.write_text(textwrap.dedent("""
+      import os, sys, time
+      if os.environ["JAX_PROCESS_ID"] == "1":
+        sys.exit(3)
+      time.sleep(120)
+  """))
+  cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", "2", "--grace", "2", "--script",
+         str(script)]
+  r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+  assert r.returncode == 3, r.stderr
+
+
+def test_launcher_timeout_and_env(tmp_path):
+  script = tmp_path / "env.py"
+  script.write_text(textwrap.dedent("""
+      import os, time
+      keys = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "JAX_CPU_COLLECTIVES_IMPLEMENTATION")
+      print(" ".join(os.environ[k] for k in keys), flush=True)
+      time.sleep(120)
+  """))
+  cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", "2", "--timeout", "3", "--grace", "2",
+         "--log_dir", str(tmp_path / "logs"), "--script", str(script)]
+  r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+  assert r.returncode == 124, r.stderr
+  addr, n, pid, coll = r.stdout.split()
+  assert addr.startswith("127.0.0.1:") and n == "2" and pid == "0" and coll == "gloo"
+  assert (tmp_path / "logs" / "process_1.log").read_text().split()[2] == "1"
