@@ -115,6 +115,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.voxel_size = [0.3, 0.3, 0.25]
     d.max_points = 40_000          # measured on the default world: <= 30k returns of 3 sensors per frame
     d.max_voxels = 12_000          # measured: <= 5.3k occupied voxels per frame (before augmentation)
+    d.capacity_buckets = [0.5, 1.0]  # 6,144 holds a frame (+ GT sampling); one compile per model
     d.max_boxes = 64               # ~8 labelled objects per frame (paper: 7.8) + GT sampling
     d.augment.gt_sampling = True
     d.augment.sample_groups = {"Pedestrian": 2, "Car": 2, "Motorcyclist": 4}
