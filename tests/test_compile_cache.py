@@ -116,3 +116,42 @@ def test_enabling_the_cache_installs_the_guard(tmp_path):
     assert not hasattr(cc.get_executable_and_time._unguarded, "_unguarded"), "wrapped once, not stacked"
   finally:
     jax.config.update("jax_compilation_cache_dir", old)
+
+
+_SECOND_PROCESS = r"""
+import sys
+import jax, jax.numpy as jnp
+from mambakd_jax.compile_cache import enable_compilation_cache
+enable_compilation_cache(sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+hits = []
+jax.monitoring.register_event_listener(
+    lambda name, **kw: hits.append(name) if name == "/jax/compilation_cache/cache_hits" else None)
+from tests.test_backbone3d import random_voxels
+from mambakd_jax.models.backbone3d import LIONLayer
+v = random_voxels(3, n_per_sample=(40, 25), capacity=96, channels=8)
+layer = LIONLayer(8, (8, 8, 4), 16, shift=True, d_state=4, drop_path=0.0)
+params = layer.init(jax.random.PRNGKey(0), v, False)["params"]
+grad = jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(layer.apply({"params": p}, v, True).features))))
+hits.clear()  # count only the gradient's own compile
+g = grad(params)
+print("HITS", len(hits), float(sum(jnp.sum(x) for x in jax.tree.leaves(g))))
+"""
+
+
+def test_second_process_loads_the_train_gradient_from_the_cache(tmp_path):
+  """A LIONLayer gradient (stacked directions, fused-scan custom VJP) compiled by one process is
+  loaded, not recompiled, by the next, and gives the same values."""
+  import subprocess
+  import sys
+  root = os.path.join(os.path.dirname(__file__), "..")
+  env = dict(os.environ, PYTHONPATH=root)
+  env.pop("MAMBAKD_XLA_CACHE", None)
+  out = []
+  for _ in range(2):
+    p = subprocess.run([sys.executable, "-c", _SECOND_PROCESS, str(tmp_path / "xla")], cwd=root, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    out.append([l for l in p.stdout.splitlines() if l.startswith("HITS")][0].split())
+  assert int(out[0][1]) == 0 and int(out[1][1]) >= 1, out
+  assert out[0][2] == out[1][2]
