@@ -32,8 +32,10 @@ STEPS = 6
 WORKER = textwrap.dedent("""
     import json, os, signal, sys
     import numpy as np
+    from mambakd_jax.compile_cache import enable_compilation_cache
     from mambakd_jax.train import sharding
     sharding.maybe_initialize_distributed()
+    enable_compilation_cache()   # the restarted job loads the killed job's executables
     import jax
     from test_distill_step import GRID, PCR, VOXEL, make_batch, standin_fns
     from mambakd_jax.config import make_config
@@ -120,6 +122,7 @@ WORKER = textwrap.dedent("""
                                                       loop.lr_schedule(cfg.train, steps)), mesh,
                                     num_replicated_args=2)
     sampler = loop.StepSampler(ds, batch_size=%(batch)d, seed=6)
+    cfg.train.ckpt_every_steps = 100   # epoch ends only
     res = loop.run_loop(workdir=os.path.join(workdir, "distill"), train_config=cfg.train, state=None,
                         make_state=make_kd_state, step_fn=traced(kd, "distill"), sampler=sampler,
                         total_steps=steps, mesh=mesh, step_args=(t_vars,), desc="distill", progress=False)
@@ -130,11 +133,13 @@ WORKER = textwrap.dedent("""
 """) % {"n": N_SAMPLES, "batch": BATCH}
 
 
-def _env():
+def _env(cache=None):
   env = dict(os.environ)
   env["JAX_PLATFORMS"] = "cpu"
   env["MAMBAKD_NO_PROGRESS"] = "1"
-  env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+  # One CPU device per process; LLVM -O0 roughly halves the compile time of the steps.
+  env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1 --xla_backend_optimization_level=0"
+  env["MAMBAKD_XLA_CACHE"] = str(cache) if cache else ""
   env["PYTHONPATH"] = os.pathsep.join([ROOT, TESTS, env.get("PYTHONPATH", "")])
   return env
 
@@ -147,7 +152,8 @@ def _launch(tmp_path, name, processes, workdir, die="", timeout=240):
   cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", str(processes), "--timeout",
          str(timeout - 20), "--grace", "5", "--script", str(script), "--", str(out), str(workdir),
          str(STEPS), die]
-  r = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
+  r = subprocess.run(cmd, cwd=ROOT, env=_env(tmp_path / "xla"), capture_output=True, text=True,
+                     timeout=timeout)
   return r, out
 
 
@@ -264,3 +270,69 @@ def test_launcher_timeout_and_env(tmp_path):
   addr, n, pid, coll = r.stdout.split()
   assert addr.startswith("127.0.0.1:") and n == "2" and pid == "0" and coll == "gloo"
   assert (tmp_path / "logs" / "process_1.log").read_text().split()[2] == "1"
+
+
+# ------------------------------------------------------------------------------ shared synthetic dataroot
+
+ENSURE = textwrap.dedent("""
+    import json, sys
+    from mambakd_jax.config import make_config
+    from mambakd_jax.data import pipeline
+    cfg = make_config("tiny").data
+    root, version = pipeline.ensure_synthetic_root(cfg, sys.argv[1], progress=False)
+    print(json.dumps({"root": root, "version": version}))
+""")
+
+
+def test_processes_sharing_a_workdir_generate_the_dataroot_once(tmp_path):
+  """Three processes start on an empty workdir at once: one generates, the others wait; all of them
+  get the same complete dataroot, and nothing is left behind (temporary copies, the lock)."""
+  script = tmp_path / "ensure.py"
+  script.write_text(ENSURE)
+  wd = tmp_path / "wd"
+  env = _env()
+  procs = [subprocess.Popen([sys.executable, str(script), str(wd)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True) for _ in range(3)]
+  outs = []
+  for p in procs:
+    try:
+      out, err = p.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+      for q in procs:
+        q.kill()
+      raise
+    assert p.returncode == 0, err[-3000:]
+    outs.append(json.loads(out.strip().splitlines()[-1]))
+  assert len({o["root"] for o in outs}) == 1
+  root = outs[0]["root"]
+  assert sorted(os.listdir(wd)) == ["data"], os.listdir(wd)
+  from mambakd_jax.data import nuscenes as nu
+  assert nu.load_infos(root, outs[0]["version"], "train", 1, False)
+
+
+def test_dataroot_lock_of_a_dead_process_is_taken_over(tmp_path):
+  from mambakd_jax.config import make_config
+  from mambakd_jax.data import pipeline
+  cfg = make_config("tiny").data
+  wd = tmp_path / "wd"
+  wd.mkdir()
+  dead = subprocess.Popen([sys.executable, "-c", "pass"])
+  dead.wait()
+  import socket
+  (wd / "data.lock").write_text(f"{socket.gethostname()} {dead.pid}\n")
+  root, _ = pipeline.ensure_synthetic_root(cfg, str(wd), progress=False)
+  assert os.path.isfile(os.path.join(root, "synthetic_meta.json"))
+  assert sorted(os.listdir(wd)) == ["data"]
+
+
+def test_dataroot_lock_held_by_a_live_process_times_out(tmp_path, monkeypatch):
+  from mambakd_jax.config import make_config
+  from mambakd_jax.data import pipeline
+  cfg = make_config("tiny").data
+  wd = tmp_path / "wd"
+  wd.mkdir()
+  import socket
+  (wd / "data.lock").write_text(f"{socket.gethostname()} {os.getpid()}\n")
+  monkeypatch.setenv(pipeline.LOCK_TIMEOUT_ENV, "0.5")
+  with pytest.raises(TimeoutError, match="delete the lock"):
+    pipeline.ensure_synthetic_root(cfg, str(wd), progress=False)

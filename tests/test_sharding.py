@@ -67,3 +67,41 @@ def test_bad_mesh_axes():
   from mambakd_jax.train import sharding
   with pytest.raises(ValueError, match="1-D"):
     sharding.make_mesh(("data", "model"))
+
+
+def test_process_rows_and_agree_in_one_process():
+  from mambakd_jax.train import sharding
+  mesh = sharding.make_mesh(("data",))
+  assert sharding.process_rows(mesh, 4) == (0, 4)
+  assert sharding.agree_max(3) == 3
+
+
+def test_shares_cut_to_the_agreed_rung_rebuild_the_global_batch(tmp_path):
+  """Per-process shares of the real data pipeline with capacity buckets (processes simulated by
+  `rows`): each share cut to the largest rung any share needs, stacked in row order, equals the
+  one-process batch (`StepSampler.batch`) key for key, at every step."""
+  from mambakd_jax.config import make_config
+  from mambakd_jax.data.pipeline import make_dataset
+  from mambakd_jax.train.loop import StepSampler
+  cfg = make_config("tiny")
+  cfg.data.capacity_buckets = [0.25, 0.5, 0.75, 1.0]
+  cfg.data.max_points = 40000   # below it the clouds are not subsampled, so the point rung varies too
+  ds = make_dataset(cfg, "train", True, workdir=str(tmp_path), progress=False)
+  assert ds._ladders is not None
+  sampler = StepSampler(ds, 2, seed=3)
+  mixed = False
+  for step in range(4):
+    _, full = sampler.batch(step)
+    parts = []
+    for rows in ((0, 1), (1, 2)):
+      sampler.rows = rows
+      parts.append(sampler.share(step)[1])
+    sampler.rows = (0, 2)
+    rungs = [p.rung for p in parts]
+    mixed |= len(set(rungs)) > 1
+    batches = [sampler.finish(p, lambda r: max(rungs)) for p in parts]
+    assert set(full) == set(batches[0])
+    for k in full:
+      np.testing.assert_array_equal(np.concatenate([b[k] for b in batches]), full[k], err_msg=f"{step} {k}")
+  assert mixed   # some step had shares that alone would have been cut to different rungs
+  sampler.close()
