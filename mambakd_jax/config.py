@@ -282,6 +282,9 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.eval_every_epochs = 4
   t.max_nonfinite_in_row = 5
   t.mesh_axes = ("data",)
+  # Forward in "bfloat16" (activations) with float32 params / optimiser state (train/loop.py
+  # `mixed_precision`), for accelerators; "float32" everywhere by default.
+  t.compute_dtype = "float32"
   if scale in ("demo", "tiny"):
     # Demo: a short schedule so that the default `run` is a demonstration of the whole pipeline on a
     # laptop CPU (measured 2026-12-14 on an idle 2-core machine: 12.1 min end to end with an empty XLA
