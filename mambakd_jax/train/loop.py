@@ -74,14 +74,56 @@ def flax_apply(module) -> Callable:
 
 
 def detector_fns(config) -> ModelFns:
-  """ModelFns of the configured detector (mambakd_jax.models.detector)."""
+  """ModelFns of the configured detector (mambakd_jax.models.detector), in the compute dtype of
+  `config.train.compute_dtype` (`mixed_precision`)."""
   from mambakd_jax.models import detector as det
   model = det.Detector(config)
-  return ModelFns(
+  fns = ModelFns(
       init=lambda rng, batch: det.init_detector(config, rng, batch),
       apply=flax_apply(model),
       loss=lambda out, batch: det.detector_loss(config, out, batch),
       decode=lambda out: det.detector_decode(config, out))
+  t = config.train if "train" in config else {}
+  return mixed_precision(fns, str(t.get("compute_dtype", "float32")))
+
+
+# Float inputs the forward consumes in the compute dtype (targets such as gt_boxes stay float32).
+COMPUTE_INPUTS = ("points",)
+
+
+def _cast_floating(tree: Any, dtype) -> Any:
+  def cast(x):
+    if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating) and x.dtype != dtype:
+      return jnp.asarray(x).astype(dtype)
+    return x
+  return jax.tree.map(cast, tree)
+
+
+def mixed_precision(fns: ModelFns, compute_dtype: str = "float32") -> ModelFns:
+  """`fns` whose forward runs in `compute_dtype` ("float32": `fns` itself; "bfloat16").
+
+  Parameters, batch statistics and the optimiser state stay float32 (the master copy): `apply` casts
+  the params and the float model inputs (`COMPUTE_INPUTS`) to the compute dtype, so the activations
+  are bfloat16, and casts every float output back to float32; the loss is computed in float32 and the
+  gradients reach the float32 params through the casts. Batch statistics keep their dtype.
+  """
+  if compute_dtype in ("float32", "fp32", ""):
+    return fns
+  if compute_dtype not in ("bfloat16", "bf16"):
+    raise ValueError(f"config.train.compute_dtype={compute_dtype!r}: expected 'float32' or 'bfloat16'")
+  dt = jnp.bfloat16
+
+  def apply(variables, batch, train: bool, rng):
+    v = dict(variables)
+    v["params"] = _cast_floating(v["params"], dt)
+    b = {k: (_cast_floating(x, dt) if k in COMPUTE_INPUTS else x) for k, x in dict(batch).items()}
+    out, bs = fns.apply(v, b, train, rng)
+    old = variables.get("batch_stats", {})
+    if bs and old:
+      bs = jax.tree.map(lambda n, o: jnp.asarray(n).astype(o.dtype), bs, old)
+    return _cast_floating(out, jnp.float32), bs
+
+  return dataclasses.replace(fns, apply=apply)
 
 
 def split_variables(variables: Mapping[str, Any]) -> Tuple[Any, Any]:
