@@ -46,7 +46,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
   d.max_boxes = 128               # M: GT boxes per sample after padding
   # Capacity buckets (data/buckets.py): a batch is cut to the smallest of these fractions of V / P
   # that holds its largest sample, so compute follows the real voxel count; [] = always V / P.
-  d.capacity_buckets = [0.125, 0.1875, 0.25, 0.375, 0.5, 0.75, 1.0]
+  d.capacity_buckets = [0.125, 0.15, 0.1875, 0.25, 0.375, 0.5, 0.75, 1.0]
   d.num_workers = 2
   d.seed = 0
   # Synthetic world (used when name == "synthetic").
