@@ -118,10 +118,10 @@ def launch(command: Sequence[str], num_processes: int, *, timeout: Optional[floa
       if failed:
         _stop(procs, grace)
         return _status(failed[0])
-      if all(c == 0 for c in codes):
-        return 0
       if received and all(c is not None for c in codes):
         return 128 + received[0]
+      if all(c == 0 for c in codes):
+        return 0
       if deadline is not None and time.monotonic() > deadline:
         print(f"launch: timeout after {timeout:g}s, stopping {num_processes} processes", file=sys.stderr,
               flush=True)

@@ -240,6 +240,24 @@ def test_two_processes_killed_and_restarted_match_one_process(tmp_path, referenc
     np.testing.assert_allclose(flat[k], want[k], rtol=2e-5, atol=2e-6, err_msg=k)
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("MAMBAKD_TEST_4PROC", "") in ("", "0"),
+                    reason="4 processes on 2 cores take minutes: set MAMBAKD_TEST_4PROC=1")
+def test_four_processes_match_one_process(tmp_path, reference):
+  r, out = _launch(tmp_path, "four", 4, tmp_path / "wd", timeout=570)
+  assert r.returncode == 0, r.stderr[-4000:]
+  ref = _report(reference, 0)
+  for p in range(4):
+    rp = _report(out, p)
+    assert rp["processes"] == 4
+    for key, seed in (("train", 5), ("distill", 6)):
+      assert rp[f"{key}_loads"] == _expected_shares(seed, 4)[0][p], (key, p)
+      assert rp[f"{key}_shapes"] == ref[f"{key}_shapes"], key
+      want, got = _params(reference, key, 0), _params(out, key, p)
+      for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=2e-6, err_msg=f"{key} p{p} {k}")
+
+
 def test_launcher_stops_the_job_when_one_process_fails(tmp_path):
   """A process that exits with an error ends the job with its status; the others are stopped."""
   script = tmp_path / "fail.py"
@@ -336,3 +354,35 @@ def test_dataroot_lock_held_by_a_live_process_times_out(tmp_path, monkeypatch):
   monkeypatch.setenv(pipeline.LOCK_TIMEOUT_ENV, "0.5")
   with pytest.raises(TimeoutError, match="delete the lock"):
     pipeline.ensure_synthetic_root(cfg, str(wd), progress=False)
+
+
+def test_launcher_forwards_sigterm(tmp_path):
+  """SIGTERM to the launcher reaches every process (each records it and exits 0); the launcher
+  then exits with 128 + SIGTERM."""
+  script = tmp_path / "trap.py"
+  script.write_text(textwrap.dedent(f"""
+      import os, signal, sys, time
+      pid = os.environ["JAX_PROCESS_ID"]
+      def on_term(*_):
+        open(os.path.join({str(tmp_path)!r}, "term_" + pid), "w").close()
+        sys.exit(0)
+      signal.signal(signal.SIGTERM, on_term)
+      open(os.path.join({str(tmp_path)!r}, "ready_" + pid), "w").close()
+      time.sleep(120)
+  """))
+  import time
+  cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", "2", "--grace", "5", "--timeout", "100",
+         "--script", str(script)]
+  p = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  try:
+    deadline = time.monotonic() + 60
+    while not all((tmp_path / f"ready_{i}").exists() for i in range(2)):
+      assert time.monotonic() < deadline and p.poll() is None
+      time.sleep(0.1)
+    p.send_signal(signal.SIGTERM)
+    rc = p.wait(timeout=60)
+  finally:
+    if p.poll() is None:
+      p.kill()
+  assert rc == 128 + signal.SIGTERM
+  assert (tmp_path / "term_0").exists() and (tmp_path / "term_1").exists()
