@@ -60,6 +60,41 @@ def test_train_then_eval_livox_ap(trained):
   assert set(ev["num_gt"]) == set(LIVOX_CLASSES)
 
 
+def test_evaluate_custom_with_oracle_forward(tmp_path, monkeypatch):
+  """pipeline.evaluate on custom data with a stand-in forward that returns the batch's GT boxes (no
+  model): AP 1 for every class with GT; shifted 2.5 m (beyond the 2 m threshold) AP 0. Checks the
+  token / GT alignment, the class order and the GT range filter of evaluate_custom."""
+  from mambakd_jax import pipeline
+  from mambakd_jax.data.pipeline import make_dataset
+  from mambakd_jax.models.heads.common import Detections
+  c = tiny_livox_config()
+  c.data.livox_world.test_scenes = 2
+  val = make_dataset(c, "test", False, workdir=str(tmp_path), progress=False)
+  shift = {"dx": 0.0}
+
+  def oracle(variables, batch):
+    b = np.array(batch["gt_boxes"], np.float32)
+    b[..., 0] += shift["dx"]
+    m = np.asarray(batch["gt_mask"])
+    return Detections(b, np.where(m, 0.9, 0.0).astype(np.float32),
+                      np.where(m, batch["gt_labels"], -1), m)
+  monkeypatch.setattr(pipeline, "forward_fn", lambda config: oracle)
+  # A car outside the grid (x = 20 m > 12.8 m): not in the batches, so not counted as a miss.
+  info = val.infos[0]
+  info["gt_boxes"] = np.r_[info["gt_boxes"], [[20.0, 0, -0.2, 4, 2, 1.5, 0, 0, 0]]].astype(np.float32)
+  info["gt_names"] = np.r_[info["gt_names"], ["Car"]]
+  info["num_lidar_pts"] = np.r_[info["num_lidar_pts"], [-1]]
+  r = pipeline.evaluate(c, None, {}, val)
+  n_gt = r["num_gt"]
+  assert r["num_samples"] == 4 and n_gt["Car"] > 0 and n_gt["Pedestrian"] > 0
+  assert r["per_class_ap"] == pytest.approx({k: (1.0 if n_gt[k] else 0.0)
+                                             for k in ("Car", "Pedestrian", "Motorcyclist")})
+  assert list(r["per_class_ap"]) == ["Car", "Pedestrian", "Motorcyclist"]   # the paper's order
+  shift["dx"] = 2.5
+  assert pipeline.evaluate(c, None, {}, val)["mAP"] == 0.0
+  assert pipeline.evaluate(c, None, {}, val, max_samples=1)["num_samples"] == 1
+
+
 def test_validation_curves_and_livox_table(tmp_path):
   from mambakd_jax import pipeline
   hist = {"teacher": [{"epoch": 1, "mAP": 0.1}, {"epoch": 2, "mAP": 0.3}],
