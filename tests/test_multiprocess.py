@@ -30,7 +30,7 @@ BATCH = 4
 STEPS = 6
 
 WORKER = textwrap.dedent("""
-    import json, os, signal, sys
+    import collections, json, os, signal, sys
     import numpy as np
     from mambakd_jax.compile_cache import enable_compilation_cache
     from mambakd_jax.train import sharding
@@ -52,6 +52,7 @@ WORKER = textwrap.dedent("""
       def __init__(self):
         self._ladders = ((32, V), (8, 8))
         self.loads = []
+        self.stats = collections.Counter()   # a truncation counter: one per large sample
       def __len__(self):
         return N
       def get_item(self, i, epoch):
@@ -61,6 +62,7 @@ WORKER = textwrap.dedent("""
         b = {k: v[0] for k, v in make_batch(1000 * epoch + int(i), b=1, v=V).items()}
         rng = np.random.default_rng([epoch, int(i)])
         n = SIZES[int(i)]
+        self.stats["voxel_capacity_drops"] += int(n > 32)
         flat = rng.choice(int(np.prod(GRID)), size=n, replace=False)
         b["voxel_coords"][:] = 0
         b["voxel_coords"][:n] = np.stack(np.unravel_index(flat, GRID), -1)
@@ -166,6 +168,12 @@ def _params(out, key, pid):
   return dict(np.load(out / f"{key}_p{pid}.npz"))
 
 
+def _epoch_counts(workdir, step):
+  with open(workdir / "metrics.jsonl") as f:
+    recs = [json.loads(l) for l in f]
+  return [r.get("data/voxel_capacity_drops", 0) for r in recs if r["split"] == "epoch" and r["step"] == step][-1]
+
+
 def _expected_shares(seed, processes):
   """Per process: the sample indices it must load over the run (StepSampler's order, its rows)."""
   from mambakd_jax.train.loop import StepSampler
@@ -219,6 +227,9 @@ def test_two_processes_killed_and_restarted_match_one_process(tmp_path, referenc
   _, batches = _expected_shares(5, 2)
   assert any((max(sizes[i] for i in b[:2]) > 32) != (max(sizes[i] for i in b[2:]) > 32) for b in batches)
   assert {32, 48} <= set(ref["train_shapes"]), ref["train_shapes"]   # batches were cut to both rungs
+  # The epoch's truncation count is the job's total (both processes' shares), as in one process.
+  drops = [_epoch_counts(d / "train", 6) for d in (reference / ".." / "wd", wd)]
+  assert drops[0] == drops[1] == sum(sizes[i] > 32 for b in batches[3:] for i in b), drops
   # Final parameters: both processes hold the one-process parameters.
   for key in ("train", "distill"):
     want = _params(reference, key, 0)

@@ -501,6 +501,11 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
           tmp_curve = curve[:-len(".png")] + ".tmp.png"
           if tlog.plot_val_curve(history, tmp_curve, title=f"{desc}: validation"):
             os.replace(tmp_curve, curve)
+        if jax.process_count() > 1:   # each process counted its own share: report the job's totals
+          keys = sorted(_TRUNCATIONS)
+          tot = sharding.sum_over_processes(np.asarray([truncated.get(k, 0) for k in keys], np.int32))
+          truncated.update({k: int(n) - truncated.get(k, 0) for k, n in zip(keys, tot)})
+          truncated = +truncated
         extra.update(_report_truncations(truncated, sampler.dataset, desc, ep + 1))
         truncated = collections.Counter()
         logger.write_epoch(ep, num_epochs, next_step, acc.means(), time.time() - t_epoch, extra)

@@ -119,6 +119,15 @@ def agree_max(value: int) -> int:
   return int(np.max(multihost_utils.process_allgather(np.asarray(value, np.int32))))
 
 
+def sum_over_processes(values: np.ndarray) -> np.ndarray:
+  """Element-wise sum of `values` over all processes (a collective, like `agree_max`)."""
+  values = np.asarray(values)
+  if jax.process_count() == 1:
+    return values
+  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+  return np.asarray(multihost_utils.process_allgather(values)).sum(axis=0).astype(values.dtype)
+
+
 def _host_value(x: Any) -> np.ndarray:
   """The full value of an array leaf on this host (fully replicated global arrays included)."""
   if isinstance(x, jax.Array) and not x.is_fully_addressable:
