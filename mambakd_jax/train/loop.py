@@ -173,7 +173,8 @@ class StepSampler:
   host batch. A dataset with capacity buckets (`_ladders` and `get_item`, data/pipeline.py) is cut
   after the processes agree on the rung (the largest one any share needs, i.e. the rung of the whole
   global batch), so every process passes the same shapes and the global batch equals the
-  one-process batch.
+  one-process batch. A share gets the same per-step `rng` as the whole batch, so that equality also
+  needs a dataset whose randomness comes from each sample's index (data/pipeline.py's does).
   """
 
   def __init__(self, dataset, batch_size: int, seed: int = 0, shuffle: bool = True):
