@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import export as jax_export
 
+from mambakd_jax import fileio
+
 MODEL_FILE = "model.jaxexport"
 METADATA_FILE = "metadata.json"
 INPUT_NAMES = ("points", "point_mask", "point_voxel", "voxel_coords", "voxel_mask")
@@ -133,8 +135,7 @@ def export_predict_fn(predict_fn: Callable, metadata: Mapping[str, Any], out_dir
       "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
       "model_bytes": len(blob),
   })
-  with open(os.path.join(out_dir, METADATA_FILE), "w") as f:
-    json.dump(md, f, indent=2, sort_keys=True)
+  fileio.write_json(os.path.join(out_dir, METADATA_FILE), md, indent=2, sort_keys=True)
   return out_dir
 
 

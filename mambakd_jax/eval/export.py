@@ -11,7 +11,6 @@ towards +y (docs/architecture.md). Out, per box (global frame):
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
@@ -271,11 +270,9 @@ def validate_submission(sub: Mapping[str, Any], sample_tokens: Optional[Iterable
 
 def write_submission(sub: Mapping[str, Any], path: str) -> str:
   """Writes the submission JSON (validated first); returns the path."""
+  from mambakd_jax import fileio
   validate_submission(sub)
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  with open(path, "w") as f:
-    json.dump(sub, f)
-  return path
+  return fileio.write_json(path, sub)
 
 
 def transform_matrix(translation: Sequence[float], rotation: Sequence[float]) -> np.ndarray:

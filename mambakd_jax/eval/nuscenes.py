@@ -26,6 +26,7 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
+from mambakd_jax import fileio
 from mambakd_jax.eval import nuscenes_metrics as nm
 
 
@@ -49,10 +50,7 @@ def read_json(path: str, what: str) -> Any:
 
 
 def _write_json(path: str, obj: Any) -> None:
-  tmp = f"{path}.tmp"
-  with open(tmp, "w") as f:
-    json.dump(obj, f, indent=2)
-  os.replace(tmp, path)
+  fileio.write_json(path, obj, indent=2)
 
 
 def run(dataroot: str, version: str, split: str, results: str, output_dir: str,

@@ -13,6 +13,8 @@ from typing import Any, Dict, List, Mapping, Optional
 
 import numpy as np
 
+from mambakd_jax import fileio
+
 log = _pylogging.getLogger("mambakd_jax.train")
 
 
@@ -154,6 +156,7 @@ def plot_val_curve(history: List[Dict[str, float]], path: str, title: str = "val
   ax.grid(alpha=0.3)
   ax.legend()
   fig.tight_layout()
-  fig.savefig(path)
+  with fileio.atomic_path(path) as tmp:
+    fig.savefig(tmp)
   plt.close(fig)
   return path
