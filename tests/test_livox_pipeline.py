@@ -13,7 +13,8 @@ from mambakd_jax.config import LIVOX_CLASSES, make_config
 
 def tiny_livox_config():
   """`make_config("livox")` (custom data, 3 classes, the embedded world) with the tiny model,
-  schedule and grid of scale "tiny" and a small world (3 scenes of 2 frames, 2 sensors)."""
+  schedule and grid of scale "tiny" and a small world (3 scenes of 2 frames, 2 sensors). For a
+  tiny `pipeline.run` (teacher from configs/teacher.py:tiny) also set `.scale = "tiny"`."""
   c = make_config("livox", name="tiny_livox")
   t = make_config("tiny")
   c.model, c.train = t.model, t.train
@@ -23,6 +24,10 @@ def tiny_livox_config():
   if "capacity_buckets" in c.data:
     c.data.capacity_buckets = []
   c.data.num_workers = 0
+  # The CenterPoint baseline's detector (configs/centerpoint.py: sparse convs + CenterHead): what is
+  # tested here is the data / evaluation path, and its train step compiles ~2x faster than the
+  # Mamba detector's and fits the persistent compilation cache (re-runs load it).
+  c.model.backbone3d.type, c.model.head.type = "sparse_conv", "center"
   c.data.augment.gt_sampling = False
   c.eval.latency_runs, c.eval.latency_warmup = 1, 1
   for k, v in dict(scenes=3, frames_per_scene=2, test_scenes=1, sensors=2, points_per_second=60_000,
