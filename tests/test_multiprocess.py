@@ -269,6 +269,34 @@ def test_four_processes_match_one_process(tmp_path, reference):
         np.testing.assert_allclose(got[k], want[k], rtol=2e-5, atol=2e-6, err_msg=f"{key} p{p} {k}")
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("MAMBAKD_TEST_MP_CLI", "") in ("", "0"),
+                    reason="the tiny detector in 2 processes takes ~10 min on 2 loaded cores: set MAMBAKD_TEST_MP_CLI=1")
+@pytest.mark.parametrize("mode", ["train", "distill"])
+def test_cli_two_processes_match_one_process(tmp_path, mode):
+  """`python -m mambakd_jax.launch --processes 2 -- --mode <mode>` with the tiny detector (global batch
+  2: one sample per process) ends with the parameters of the 1-process CLI run."""
+  from mambakd_jax.train.checkpoint import restore_variables
+  import jax
+  env = _env(tmp_path / "xla")
+  results, params = [], []
+  for n in (1, 2):
+    wd = tmp_path / f"wd{n}"
+    cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", str(n), "--timeout", "1700", "--",
+           "--config", "configs/student_h.py:tiny", "--mode", mode, "--config.train.steps=2",
+           "--workdir", str(wd)]
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stderr[-4000:]
+    results.append(json.loads([l for l in r.stdout.splitlines() if l.startswith("{")][-1]))
+    stage = wd / ("train" if mode == "train" else "student_kd")
+    _, v = restore_variables(str(stage))
+    params.append({jax.tree_util.keystr(k): np.asarray(x) for k, x in jax.tree_util.tree_leaves_with_path(v)})
+  np.testing.assert_allclose(results[1]["final_loss"], results[0]["final_loss"], rtol=1e-4)
+  assert params[0].keys() == params[1].keys()
+  for k in params[0]:
+    np.testing.assert_allclose(params[1][k], params[0][k], rtol=1e-4, atol=1e-5, err_msg=k)
+
+
 def test_launcher_stops_the_job_when_one_process_fails(tmp_path):
   """A process that exits with an error ends the job with its status; the others are stopped."""
   script = tmp_path / "fail.py"
