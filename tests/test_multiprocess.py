@@ -275,26 +275,38 @@ def test_four_processes_match_one_process(tmp_path, reference):
 @pytest.mark.parametrize("mode", ["train", "distill"])
 def test_cli_two_processes_match_one_process(tmp_path, mode):
   """`python -m mambakd_jax.launch --processes 2 -- --mode <mode>` with the tiny detector (global batch
-  2: one sample per process) ends with the parameters of the 1-process CLI run."""
+  2: one sample per process) reproduces the 1-process CLI run: the same loss at every step.
+
+  Parameters match except where Adam amplifies rounding noise: a bias feeding a BatchNorm has a zero
+  true gradient, its float gradient is noise that differs with the reduction order (one device vs an
+  all-reduce), and Adam moves it by about +-lr per step whatever the noise's size (measured: 37 of 368
+  arrays, all at most 0.0065 apart, the largest three biases before a BatchNorm). So most arrays must
+  match closely and none may differ by more than 2 * lr per step.
+  """
   from mambakd_jax.train.checkpoint import restore_variables
   import jax
   env = _env(tmp_path / "xla")
-  results, params = [], []
+  losses, params = [], []
   for n in (1, 2):
     wd = tmp_path / f"wd{n}"
     cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", str(n), "--timeout", "1700", "--",
            "--config", "configs/student_h.py:tiny", "--mode", mode, "--config.train.steps=2",
-           "--workdir", str(wd)]
+           "--config.train.log_every_steps=1", "--workdir", str(wd)]
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, r.stderr[-4000:]
-    results.append(json.loads([l for l in r.stdout.splitlines() if l.startswith("{")][-1]))
     stage = wd / ("train" if mode == "train" else "student_kd")
+    with open(stage / "metrics.jsonl") as f:
+      recs = [json.loads(l) for l in f]
+    losses.append([rec["loss"] for rec in recs if rec["split"] == mode and "loss" in rec])
     _, v = restore_variables(str(stage))
     params.append({jax.tree_util.keystr(k): np.asarray(x) for k, x in jax.tree_util.tree_leaves_with_path(v)})
-  np.testing.assert_allclose(results[1]["final_loss"], results[0]["final_loss"], rtol=1e-4)
+  assert len(losses[0]) == 2
+  np.testing.assert_allclose(losses[1], losses[0], rtol=1e-4)
   assert params[0].keys() == params[1].keys()
-  for k in params[0]:
-    np.testing.assert_allclose(params[1][k], params[0][k], rtol=1e-4, atol=1e-5, err_msg=k)
+  close = [np.allclose(params[1][k], params[0][k], rtol=1e-4, atol=1e-5) for k in params[0]]
+  assert np.mean(close) > 0.8, np.mean(close)
+  worst = max(float(np.max(np.abs(params[1][k] - params[0][k]))) for k in params[0])
+  assert worst <= 2 * 2 * 0.003 + 1e-4, worst   # 2 steps, tiny lr 0.003
 
 
 def test_launcher_stops_the_job_when_one_process_fails(tmp_path):
