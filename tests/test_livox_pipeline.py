@@ -122,3 +122,27 @@ def test_validation_curves_and_livox_table(tmp_path):
   t = pipeline.livox_rows_table(rows).splitlines()
   assert t[0].startswith("| Method | Latency (ms) | Car (%) | Pedestrian (%) | Motorcyclist (%)")
   assert t[3] == "| student_h+KD | **12** | **95.00** | **50.00** | **35.00** | **60.00** |"
+
+
+def test_robot_demo_walking_sequence(tmp_path):
+  """experiments/robot_demo.py --walk with a stand-in exported detector (tests/test_deploy.py): per
+  frame stop decisions vs the true pedestrians, precision / recall, latency and the plot."""
+  import sys
+  from test_deploy import MD, _cloud, _inputs, _predict_fn, _variables
+  from mambakd_jax.deploy import export as dexp
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  sys.path.insert(0, os.path.join(root, "experiments"))
+  import robot_demo
+  art = str(tmp_path / "artifact")
+  dexp.export_predict_fn(_predict_fn(_variables(_inputs(_cloud()))), dict(MD), art)
+  out, png = str(tmp_path / "walk.json"), str(tmp_path / "walk.png")
+  assert robot_demo.main(["--model", art, "--walk", "8", "--walk-sensors", "1", "--walk-pps", "50000",
+                          "--score-thresh", "0.0", "--out", out, "--plot", png]) == 0
+  res = json.load(open(out))
+  frames, w = res["frames"], res["walk"]
+  assert len(frames) == 8 and 0 < sum(f["stop_gt"] for f in frames) < 8   # a pedestrian enters the path
+  assert all(f["latency_ms"] > 0 for f in frames)
+  d = np.array([f["stop_detections"] for f in frames])
+  g = np.array([f["stop_gt"] for f in frames])
+  assert (w["tp"], w["fp"], w["fn"]) == (int((d & g).sum()), int((d & ~g).sum()), int((~d & g).sum()))
+  assert os.path.getsize(png) > 10_000
