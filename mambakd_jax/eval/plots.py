@@ -13,6 +13,7 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from mambakd_jax.eval import cpr as cpr_lib
 
@@ -202,8 +203,9 @@ def validation_curve(histories: Mapping[str, Sequence[Tuple[float, float]]], pat
     top = max(top, float(np.nanmax(y)))
   ax.margins(x=0.07)
   ax.set_xlabel("epoch")
+  ax.xaxis.set_major_locator(MaxNLocator(integer=True))
   ax.set_ylabel("mAP (%)" if percent else "mAP")
-  ax.set_ylim(0, max(top * 1.15, 1e-3))
+  ax.set_ylim(0, max(top * 1.15, 0.05 * scale))   # at least 0 .. 5 %: a flat start stays readable
   ax.set_title(title)
   ax.grid(alpha=0.3)
   ax.legend(loc="upper left", fontsize=9)
