@@ -18,7 +18,8 @@ Sensor model (one Mid-360). Public values, from the Livox Mid-360 product page /
   * detection range 40 m at 10 % reflectivity, 70 m at 80 %; close-range blind zone 0.1 m;
   * range precision <= 2 cm (1 sigma, at 10 m), angular precision < 0.15 deg (1 sigma);
   * a non-repetitive scan pattern whose FoV coverage grows with integration time;
-  * reflectivity byte: 0..150 for diffuse targets of 0..100 % reflectivity (151..255 retro-reflectors).
+  * reflectivity byte: 0..150 for diffuse targets of 0..100 % reflectivity, 151..255 for
+    retro-reflectors (the point format of the Livox SDK / Livox-SDK2 documentation).
 Assumptions (not in the spec):
   * the pattern itself is proprietary. Here the head turns at 10 rev/s and the elevation follows
     two incommensurate sinusoids (a Risley-prism-like rosette sum, 1618 Hz and 2236 Hz), so no two
@@ -31,9 +32,9 @@ Assumptions (not in the spec):
 Robot rig (assumptions; the paper only shows a photo, Fig. 1): three sensors, `top` level at 0.70 m
 above the ground (the reference of the merged frame), `front` at 0.62 m and `rear` at 0.60 m, both
 pitched 20 deg down (rear turned 180 deg) so that the ground next to the robot is seen despite the
--7 deg lower FoV limit. Each mount has an as-built error (1 cm, 0.3 deg, 1 sigma) and the
-calibration used for the merge a residual error (0.5 cm, 0.05 deg), so the merged clouds are
-slightly misregistered as after a real calibration. The trot adds a 2 Hz body bob (2 cm) and
+-7 deg lower FoV limit. The front and rear mounts have an as-built error (1 cm, 0.3 deg, 1 sigma)
+and the calibration used for the merge a residual error (0.5 cm, 0.05 deg), so the merged clouds
+are slightly misregistered as after a real calibration (the top sensor defines the frame). The trot adds a 2 Hz body bob (2 cm) and
 pitch / roll sway (1 / 1.5 deg).
 
 Robot frame: origin at the top sensor, x forward, y left, z up, levelled with the body's roll /
