@@ -151,7 +151,16 @@ def test_default_data_of_livox_scale(tmp_path):
   stamp = os.path.getmtime(os.path.join(wd, "data", "livox_world_meta.json"))
   make_dataset(c, "test", False, workdir=wd, progress=False)            # cached
   assert os.path.getmtime(os.path.join(wd, "data", "livox_world_meta.json")) == stamp
-  c.data.livox_world.seed = 5                                            # other settings: regenerated
+  # Other settings: regenerated, here past a lock left by a dead process of this host.
+  import socket
+  import subprocess
+  import sys
+  dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                        text=True).stdout.strip()
+  with open(os.path.join(wd, "data.lock"), "w") as f:
+    f.write(f"{socket.gethostname()} {dead}\n")
+  c.data.livox_world.seed = 5
   make_dataset(c, "test", False, workdir=wd, progress=False)
   with open(os.path.join(wd, "data", "livox_world_meta.json")) as f:
     assert '"seed": 5' in f.read()
+  assert sorted(os.listdir(wd)) == ["cache", "data"] or sorted(os.listdir(wd)) == ["data"]
