@@ -35,6 +35,7 @@ WORKER = textwrap.dedent("""
     from mambakd_jax.compile_cache import enable_compilation_cache
     from mambakd_jax.train import sharding
     sharding.maybe_initialize_distributed()
+    assert sharding.maybe_initialize_distributed()   # a second call (pipeline.run after main) is harmless
     enable_compilation_cache()   # the restarted job loads the killed job's executables
     import jax
     from test_distill_step import GRID, PCR, VOXEL, make_batch, standin_fns
