@@ -147,7 +147,7 @@ def _env(cache=None):
   return env
 
 
-def _launch(tmp_path, name, processes, workdir, die="", timeout=240):
+def _launch_cmd(tmp_path, name, processes, workdir, die, timeout):
   out = tmp_path / name
   out.mkdir()
   script = tmp_path / "worker.py"
@@ -155,9 +155,43 @@ def _launch(tmp_path, name, processes, workdir, die="", timeout=240):
   cmd = [sys.executable, "-m", "mambakd_jax.launch", "--processes", str(processes), "--timeout",
          str(timeout - 20), "--grace", "5", "--script", str(script), "--", str(out), str(workdir),
          str(STEPS), die]
+  return cmd, out
+
+
+def _launch(tmp_path, name, processes, workdir, die="", timeout=420):
+  cmd, out = _launch_cmd(tmp_path, name, processes, workdir, die, timeout)
   r = subprocess.run(cmd, cwd=ROOT, env=_env(tmp_path / "xla"), capture_output=True, text=True,
                      timeout=timeout)
   return r, out
+
+
+class _Background:
+  """The 1-process reference job, started at once and waited for when a test needs it (it runs
+  beside the multi-process jobs: the compiles are mostly single-threaded)."""
+
+  def __init__(self, tmp, timeout=480):
+    cmd, self.out = _launch_cmd(tmp, "one", 1, tmp / "wd", "", timeout)
+    self.timeout = timeout
+    self.proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(tmp / "xla"), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+    self.checked = False
+
+  def result(self):
+    if not self.checked:
+      try:
+        _, err = self.proc.communicate(timeout=self.timeout)
+      except subprocess.TimeoutExpired:
+        self.proc.kill()
+        self.proc.communicate()
+        raise
+      assert self.proc.returncode == 0, err[-4000:]
+      self.checked = True
+    return self.out
+
+  def close(self):
+    if self.proc.poll() is None:
+      self.proc.kill()
+      self.proc.communicate()
 
 
 def _report(out, pid):
@@ -190,10 +224,9 @@ def _expected_shares(seed, processes):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-  tmp = tmp_path_factory.mktemp("mp_ref")
-  r, out = _launch(tmp, "one", 1, tmp / "wd")
-  assert r.returncode == 0, r.stderr[-4000:]
-  return out
+  bg = _Background(tmp_path_factory.mktemp("mp_ref"))
+  yield bg
+  bg.close()
 
 
 @pytest.mark.slow
@@ -208,6 +241,7 @@ def test_two_processes_killed_and_restarted_match_one_process(tmp_path, referenc
   r, out = _launch(tmp_path, "resumed", 2, wd)
   assert r.returncode == 0, r.stderr[-4000:]
   reps = [_report(out, p) for p in range(2)]
+  reference = reference.result()
   ref = _report(reference, 0)
   assert [rp["processes"] for rp in reps] == [2, 2] and ref["processes"] == 1
   assert reps[0]["train"]["resumed_from"] == reps[1]["train"]["resumed_from"]
@@ -258,6 +292,7 @@ def test_two_processes_killed_and_restarted_match_one_process(tmp_path, referenc
 def test_four_processes_match_one_process(tmp_path, reference):
   r, out = _launch(tmp_path, "four", 4, tmp_path / "wd", timeout=570)
   assert r.returncode == 0, r.stderr[-4000:]
+  reference = reference.result()
   ref = _report(reference, 0)
   for p in range(4):
     rp = _report(out, p)
