@@ -331,8 +331,15 @@ def _predict(config, workdir: str, points_path: str, pts, out: str, tmp: str) ->
     json.dump({"points": os.path.abspath(points_path), "checkpoint_dir": d, "step": step,
                "num_points": int(len(pts)), "detections": boxes}, f, indent=2)
   os.replace(tmp, out)
+  from mambakd_jax.eval import plots
+  r = [float(v) for v in config.data.point_cloud_range]
+  pred = np.asarray([b["center"] + b["size"] + [b["yaw"]] for b in boxes], np.float64).reshape(-1, 7)
+  picture = plots.bev_plot(pts, None, pred, out[:-len(".json")] + ".png",
+                           pred_scores=np.asarray([b["score"] for b in boxes]),
+                           pred_labels=np.asarray([b["label"] for b in boxes], np.int64), class_names=names,
+                           extent=(r[0], r[3], r[1], r[4]), title=f"{config.name}: {os.path.basename(points_path)}")
   return {"mode": "predict", "config": config.name, "points": points_path, "output": out,
-          "checkpoint_dir": d, "fresh_weights": d is None, "num_detections": len(boxes)}
+          "bev_picture": picture, "checkpoint_dir": d, "fresh_weights": d is None, "num_detections": len(boxes)}
 
 
 def mode_export(config, workdir: str) -> Dict[str, Any]:

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from mambakd_jax import fileio
 from mambakd_jax.models.initialize import fast_init
 from mambakd_jax.train import loop, sharding
 from mambakd_jax.train.checkpoint import restore_variables
@@ -68,9 +69,9 @@ def teacher_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
 
 
 def save_config(config: ml_collections.ConfigDict, workdir: str) -> None:
-  os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, "config.json"), "w") as f:
-    f.write(config.to_json_best_effort(indent=2))
+  with fileio.atomic_path(os.path.join(workdir, "config.json")) as tmp:
+    with open(tmp, "w") as f:
+      f.write(config.to_json_best_effort(indent=2))
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -250,11 +251,7 @@ def _eval_limit(config) -> Optional[int]:
 
 
 def _write_eval(workdir: str, key: str, metrics: Mapping[str, Any]) -> None:
-  os.makedirs(workdir, exist_ok=True)
-  tmp = os.path.join(workdir, "eval.json.tmp")
-  with open(tmp, "w") as f:
-    json.dump({"key": key, "metrics": metrics}, f, indent=2)
-  os.replace(tmp, os.path.join(workdir, "eval.json"))
+  fileio.write_json(os.path.join(workdir, "eval.json"), {"key": key, "metrics": metrics}, indent=2)
 
 
 def _eval_fn(config, fns, val_ds, workdir: str, tag: str) -> Optional[Callable]:
@@ -422,8 +419,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
     result["validation_curve"] = curve
   if config.data.name == "custom":
     result["livox_table"] = livox_rows_table(rows)
-  with open(os.path.join(workdir, "results.json"), "w") as f:
-    json.dump(result, f, indent=2)
+  fileio.write_json(os.path.join(workdir, "results.json"), result, indent=2)
   print(format_table(rows, result["device"]), file=sys.stderr, flush=True)
   if "livox_table" in result:
     print(result["livox_table"], file=sys.stderr, flush=True)

@@ -94,6 +94,7 @@ def test_tiny_end_to_end_run(tmp_path):
   assert r.returncode == 0, r.stderr[-4000:]
   p = _json_line(r.stdout)
   assert not p["fresh_weights"]
+  assert p["bev_picture"].endswith(".png") and os.path.getsize(p["bev_picture"]) > 1000
   dets = json.load(open(p["output"]))["detections"]
   for d in dets:
     assert set(d) >= {"center", "size", "yaw", "velocity", "class_name", "score"}

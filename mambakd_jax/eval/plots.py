@@ -23,9 +23,10 @@ CURVE_COLORS = ("#00b8d4", "#8e5cf7", "#ff9800", "#43a047", "#e91e63", "#607d8b"
 
 
 def _save(fig: Figure, path: str, dpi: int = 110) -> str:
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  from mambakd_jax import fileio
   FigureCanvasAgg(fig)
-  fig.savefig(path, dpi=dpi)
+  with fileio.atomic_path(path) as tmp:
+    fig.savefig(tmp, dpi=dpi)
   return path
 
 
