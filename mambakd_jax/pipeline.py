@@ -96,7 +96,8 @@ _FORWARD_CACHE: Dict[str, Callable] = {}
 def forward_fn(config) -> Callable:
   """jit(variables, batch -> Detections) of the configured detector in eval mode, one per model config
   (so validation during training, the final evaluation and the latency measurement share one compile)."""
-  key = config.model.to_json_best_effort() + config.data.to_json_best_effort()
+  key = (config.model.to_json_best_effort() + config.data.to_json_best_effort()
+         + str(config.train.get("compute_dtype", "float32")))
   if key not in _FORWARD_CACHE:
     fns = loop.detector_fns(config)
     _FORWARD_CACHE[key] = jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))

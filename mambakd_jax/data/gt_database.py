@@ -56,10 +56,10 @@ def build_gt_database(infos: Sequence[Dict], load_points: Callable[[Dict], np.nd
 
 def save_gt_database(path: str, db: Dict[str, Dict[str, np.ndarray]]) -> None:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  from mambakd_jax import fileio
   flat = {f"{c}/{k}": v for c, d in db.items() for k, v in d.items()}
-  tmp = path + ".tmp.npz"
-  np.savez(tmp, **flat)
-  os.replace(tmp, path)
+  with fileio.atomic_path(path) as tmp:  # per-process temporary name, same .npz extension
+    np.savez(tmp, **flat)
 
 
 def load_gt_database(path: str) -> Dict[str, Dict[str, np.ndarray]]:

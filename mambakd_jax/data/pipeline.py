@@ -29,6 +29,7 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from mambakd_jax import fileio
 from mambakd_jax.data import augment as aug
 from mambakd_jax.data import buckets
 from mambakd_jax.data import custom as custom_fmt
@@ -566,11 +567,7 @@ def _infos_cache(workdir: str, tag: Dict[str, Any], build) -> List[Dict]:
     with open(path) as f:
       return nu.infos_from_json(json.load(f))
   infos = build()
-  os.makedirs(os.path.dirname(path), exist_ok=True)
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(nu.infos_to_json(infos), f)
-  os.replace(tmp, path)
+  fileio.write_json(path, nu.infos_to_json(infos))  # per-process temporary name: no clash
   return infos
 
 
