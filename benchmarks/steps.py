@@ -1,0 +1,268 @@
+"""The real training steps side by side: compile time, step time, peak host memory, roofline.
+
+  python benchmarks/steps.py                      # demo: teacher / student-h train steps, student-h KD step
+  python benchmarks/steps.py --scale tiny --batches 2
+  python benchmarks/steps.py --variants baseline,current --steps teacher
+
+Each (variant, step) runs in a fresh subprocess with the persistent compilation cache off, so compile
+time and peak RSS (ru_maxrss of that process) are its own. A step is the function the training loop
+jits (`train.loop.make_train_step` / `distill.step.make_distill_step`, optimizer included) on the
+first `--batches` batches of the training sampler; every capacity rung those batches use is
+compiled (lazily, as in training) and the step time is the mean over the batches of the best of
+`--repeats` runs. Variants:
+
+  baseline: one static capacity (config.data.capacity_buckets = []) and one MambaBlock per
+            direction (backbone3d.stack_directions = False): the code before capacity buckets.
+  current:  the configs as they are.
+
+Roofline: FLOPs and bytes accessed of each compiled step from XLA's cost analysis, the achieved
+GFLOP/s and GB/s, next to this machine's measured f32 matmul peak and copy bandwidth (both measured
+in the parent process with all cores). XLA:CPU's byte counts are the operands' sizes per HLO op, an
+upper bound on DRAM traffic (fused kernels keep much of it in cache).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+STEPS = ("teacher", "student", "kd")
+VARIANTS = ("baseline", "current")
+
+
+def _apply_variant(cfg, variant: str) -> None:
+  if variant == "baseline":
+    cfg.data.capacity_buckets = []
+    cfg.model.backbone3d.stack_directions = False
+  elif variant != "current":
+    raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
+
+
+def _cost(compiled) -> dict:
+  try:
+    ca = compiled.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    return {"flops": float(ca.get("flops", 0.0)), "bytes": float(ca.get("bytes accessed", 0.0))}
+  except Exception:  # cost analysis is best effort on some backends
+    return {"flops": 0.0, "bytes": 0.0}
+
+
+def _object_count(compiled):
+  from mambakd_jax.compile_cache import object_count
+  if hasattr(compiled, "objects"):
+    return compiled.objects()
+  try:
+    return object_count(compiled.runtime_executable().serialize())
+  except Exception:
+    return None
+
+
+class _Composed:
+  """`kd(state, teacher_forward(t_vars, batch), batch)` with jit-like lower/compile (both parts)."""
+
+  def __init__(self, t_fwd, kd):
+    self.t_fwd, self.kd = t_fwd, kd
+
+  def lower(self, state, t_vars, batch):
+    return _ComposedLowered(self, state, t_vars, batch)
+
+
+class _ComposedLowered:
+  def __init__(self, c, state, t_vars, batch):
+    import jax
+    self.t_low = c.t_fwd.lower(t_vars, batch)
+    t_out = jax.eval_shape(c.t_fwd, t_vars, batch)
+    self.k_low = c.kd.lower(state, t_out, batch)
+
+  def compile(self):
+    return _ComposedCompiled(self.t_low.compile(), self.k_low.compile())
+
+
+class _ComposedCompiled:
+  def __init__(self, t, k):
+    self.t, self.k = t, k
+
+  def __call__(self, state, t_vars, batch):
+    return self.k(state, self.t(t_vars, batch), batch)
+
+  def cost_analysis(self):
+    a, b = _cost(self.t), _cost(self.k)
+    return {"flops": a["flops"] + b["flops"], "bytes accessed": a["bytes"] + b["bytes"]}
+
+  def objects(self):
+    return [_object_count(self.t), _object_count(self.k)]
+
+
+def child(step: str, variant: str, scale: str, student: str, batches: int, repeats: int, workdir: str) -> dict:
+  """One measurement (runs in its own process)."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from mambakd_jax.train import loop
+  from mambakd_jax.pipeline import datasets, load_config_file, teacher_config, example_batch
+
+  t_cfg = load_config_file("teacher", scale)
+  s_cfg = load_config_file(student, scale)
+  for c in (t_cfg, s_cfg):
+    _apply_variant(c, variant)
+  cfg = t_cfg if step == "teacher" else s_cfg
+  train_ds, _ = datasets(cfg, os.path.join(workdir, scale))
+  sampler = loop.StepSampler(train_ds, int(cfg.train.batch_size), seed=int(cfg.train.seed))
+  host_batches = [sampler.batch(s)[1] for s in range(batches)]
+  fns = loop.detector_fns(cfg)
+  ex = example_batch(train_ds)
+  total = 1000
+  rng = jax.random.PRNGKey(0)
+  variables = fns.init(rng, ex)
+  if step in ("teacher", "student"):
+    state = loop.create_state(cfg.train, variables, total, rng)
+    fn = jax.jit(loop.make_train_step(fns, loop.lr_schedule(cfg.train, total)), donate_argnums=())
+    args_of = lambda b: (state, b)
+  else:
+    from mambakd_jax.distill import projectors
+    from mambakd_jax.distill import step as kd_step
+    t_fns = loop.detector_fns(t_cfg)
+    t_vars = t_fns.init(jax.random.PRNGKey(1), ex)
+    spec = kd_step.DistillSpec.from_config(s_cfg)
+    t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], t_vars, ex)
+    width = kd_step.select_level(t_shape, spec.feature_source).num_channels
+    proj = projectors.make_projector(str(s_cfg.distill.projector), width, s_cfg.model, spec.feature_source)
+    p_params = jax.jit(lambda v, b, r: kd_step.init_projector(proj, fns.apply, v, b, r, spec.feature_source))(
+        variables, ex, rng)
+    state = loop.create_state(s_cfg.train, variables, total, rng, {"projector": p_params})
+    lr_fn = loop.lr_schedule(s_cfg.train, total)
+    if variant == "baseline":  # one executable: teacher forward + student step
+      fn = jax.jit(kd_step.make_distill_step(fns, t_fns, proj, spec, lr_fn))
+      args_of = lambda b: (state, t_vars, b)
+    else:  # as the pipeline: the teacher forward and the student's step, two executables
+      t_fwd = jax.jit(kd_step.teacher_forward(t_fns))
+      fn = _Composed(t_fwd, jax.jit(kd_step.make_distill_step_on_outputs(fns, proj, spec, lr_fn)))
+      args_of = lambda b: (state, t_vars, b)
+
+  rungs = {}
+  for hb in host_batches:
+    v = int(hb["voxel_coords"].shape[1])
+    jb = {k: jnp.asarray(x) for k, x in hb.items()}
+    if v not in rungs:
+      t0 = time.perf_counter()
+      lowered = fn.lower(*args_of(jb))
+      t1 = time.perf_counter()
+      compiled = lowered.compile()
+      t2 = time.perf_counter()
+      rungs[v] = {"compiled": compiled, "trace_s": t1 - t0, "compile_s": t2 - t1, "times": [],
+                  "cost": _cost(compiled), "objects": _object_count(compiled)}
+      jax.block_until_ready(compiled(*args_of(jb)))
+    r = rungs[v]
+    best = float("inf")
+    for _ in range(repeats):
+      t0 = time.perf_counter()
+      jax.block_until_ready(r["compiled"](*args_of(jb)))
+      best = min(best, time.perf_counter() - t0)
+    r["times"].append(best)
+  per_batch = [t for r in rungs.values() for t in r["times"]]
+  step_s = float(np.mean(per_batch))
+  flops = float(np.mean([r["cost"]["flops"] for r in rungs.values() for _ in r["times"]]))
+  nbytes = float(np.mean([r["cost"]["bytes"] for r in rungs.values() for _ in r["times"]]))
+  return {
+      "step": step, "variant": variant, "scale": scale, "model": "teacher" if step == "teacher" else student,
+      "batch_size": int(cfg.train.batch_size), "batches": batches,
+      "real_voxels_per_batch": [int(np.asarray(hb["voxel_mask"]).sum()) for hb in host_batches],
+      "rungs": {str(v): {"trace_s": round(r["trace_s"], 1), "compile_s": round(r["compile_s"], 1),
+                         "step_s": [round(t, 3) for t in r["times"]], "objects": r["objects"],
+                         "gflop": round(r["cost"]["flops"] / 1e9, 2), "gbyte": round(r["cost"]["bytes"] / 1e9, 2)}
+                for v, r in rungs.items()},
+      "step_s": round(step_s, 3),
+      "compile_s_max": round(max(r["trace_s"] + r["compile_s"] for r in rungs.values()), 1),
+      "achieved_gflops": round(flops / step_s / 1e9, 2), "achieved_gbs": round(nbytes / step_s / 1e9, 2),
+      "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
+  }
+
+
+def machine_limits() -> dict:
+  """Measured f32 matmul GFLOP/s and copy GB/s (read + write) with all cores."""
+  import jax
+  import jax.numpy as jnp
+  n = 2048
+  a = jnp.ones((n, n), jnp.float32)
+  mm = jax.jit(lambda x: x @ x)
+  jax.block_until_ready(mm(a))
+  best = min(_timed(mm, a) for _ in range(5))
+  x = jnp.ones((64 * 1024 * 1024,), jnp.float32)  # 256 MiB
+  cp = jax.jit(lambda v: v * 1.0001)
+  jax.block_until_ready(cp(x))
+  best_cp = min(_timed(cp, x) for _ in range(5))
+  return {"matmul_gflops": round(2 * n ** 3 / best / 1e9, 1), "copy_gbs": round(2 * x.nbytes / best_cp / 1e9, 1)}
+
+
+def _timed(fn, x) -> float:
+  import jax
+  t = time.perf_counter()
+  jax.block_until_ready(fn(x))
+  return time.perf_counter() - t
+
+
+def main() -> None:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--scale", default="demo")
+  ap.add_argument("--student", default="student_h")
+  ap.add_argument("--steps", default=",".join(STEPS))
+  ap.add_argument("--variants", default=",".join(VARIANTS))
+  ap.add_argument("--batches", type=int, default=4)
+  ap.add_argument("--repeats", type=int, default=2)
+  ap.add_argument("--workdir", default="/tmp/mambakd_bench_steps")
+  ap.add_argument("--json", default="", help="also write all rows to this JSON file")
+  ap.add_argument("--child", default="", help=argparse.SUPPRESS)
+  args = ap.parse_args()
+  if args.child:
+    step, variant = args.child.split(":")
+    print("RESULT " + json.dumps(child(step, variant, args.scale, args.student, args.batches, args.repeats,
+                                       args.workdir)), flush=True)
+    return
+  import jax
+  lim = machine_limits()
+  print(f"machine: {platform.machine()} | {os.cpu_count()} CPUs | jax {jax.__version__} on "
+        f"{jax.devices()[0].platform} | load avg {os.getloadavg()[0]:.1f} | f32 matmul "
+        f"{lim['matmul_gflops']} GFLOP/s, copy {lim['copy_gbs']} GB/s", flush=True)
+  rows = []
+  env = dict(os.environ, MAMBAKD_XLA_CACHE="", MAMBAKD_NO_PROGRESS="1")
+  for step in [s.strip() for s in args.steps.split(",") if s.strip()]:
+    for variant in [v.strip() for v in args.variants.split(",") if v.strip()]:
+      cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{step}:{variant}", "--scale", args.scale,
+             "--student", args.student, "--batches", str(args.batches), "--repeats", str(args.repeats),
+             "--workdir", args.workdir]
+      p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+      line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+      if p.returncode != 0 or not line:
+        print(f"{step:8s} {variant:9s} FAILED (rc {p.returncode}): {p.stderr.strip().splitlines()[-1:]}", flush=True)
+        continue
+      r = json.loads(line[0][len("RESULT "):])
+      r["machine"] = lim
+      rows.append(r)
+      pct = 100 * r["achieved_gflops"] / lim["matmul_gflops"] if lim["matmul_gflops"] else 0.0
+      print(f"{step:8s} {variant:9s} step {r['step_s']:7.3f} s | compile <= {r['compile_s_max']:6.1f} s | "
+            f"peak RSS {r['peak_rss_gb']:5.2f} GB | rungs {sorted(int(v) for v in r['rungs'])} | "
+            f"{r['achieved_gflops']:6.2f} GFLOP/s ({pct:.1f} % of matmul peak), {r['achieved_gbs']:6.2f} GB/s | "
+            f"objects {[v['objects'] for v in r['rungs'].values()]}", flush=True)
+  by = {(r["step"], r["variant"]): r for r in rows}
+  for step in STEPS:
+    if (step, "baseline") in by and (step, "current") in by:
+      b, c = by[(step, "baseline")], by[(step, "current")]
+      print(f"{step:8s} speed-up {b['step_s'] / c['step_s']:.2f}x, compile {b['compile_s_max']:.0f} -> "
+            f"{c['compile_s_max']:.0f} s")
+  if args.json:
+    with open(args.json + ".tmp", "w") as f:
+      json.dump(rows, f, indent=1)
+    os.replace(args.json + ".tmp", args.json)
+
+
+if __name__ == "__main__":
+  main()
