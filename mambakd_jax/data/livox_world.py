@@ -61,8 +61,6 @@ import argparse
 import json
 import math
 import os
-import shutil
-import socket
 import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -555,48 +553,13 @@ def ensure_world_root(data_cfg, workdir: str, progress: bool = True) -> str:
   when absent or written with other settings: next to it, then renamed into place, by the one
   process that takes `<root>.lock` (others sharing the workdir wait; the synthetic set's lock
   protocol of data/pipeline.py: a dead owner's lock is taken over)."""
-  from mambakd_jax.data import pipeline as dp  # pylint: disable=g-import-not-at-top
+  from mambakd_jax import fileio  # pylint: disable=g-import-not-at-top
   root = os.path.join(workdir, "data")
   kw = settings_from_config(data_cfg)
   want = world_meta(**kw)
-  lock = f"{root}.lock"
-  timeout = float(os.environ.get(dp.LOCK_TIMEOUT_ENV, "3600"))
-  deadline = time.monotonic() + timeout
   os.makedirs(workdir, exist_ok=True)
-  while not _world_ready(root, want):
-    try:
-      fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    except FileExistsError:
-      if dp._lock_owner_gone(lock):  # pylint: disable=protected-access
-        try:
-          os.remove(lock)
-        except FileNotFoundError:
-          pass
-      elif time.monotonic() > deadline:
-        raise TimeoutError(f"waited {timeout:.0f}s for another process to generate {root} (lock "
-                           f"{lock}); delete the lock if no process is generating it") from None
-      else:
-        time.sleep(dp._LOCK_POLL_S)  # pylint: disable=protected-access
-      continue
-    try:
-      os.write(fd, f"{socket.gethostname()} {os.getpid()}\n".encode())
-      os.close(fd)
-      if not _world_ready(root, want):
-        tmp = f"{root}.tmp-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        generate_world(tmp, workers=int(data_cfg.livox_world.get("workers", 1)), progress=progress, **kw)
-        old = None
-        if os.path.exists(root):
-          old = f"{root}.old-{os.getpid()}"
-          os.replace(root, old)
-        os.replace(tmp, root)
-        if old is not None:
-          shutil.rmtree(old, ignore_errors=True)
-    finally:
-      try:
-        os.remove(lock)
-      except FileNotFoundError:
-        pass
+  fileio.build_dir_locked(root, lambda: _world_ready(root, want), lambda tmp: generate_world(
+      tmp, workers=int(data_cfg.livox_world.get("workers", 1)), progress=progress, **kw))
   return root
 
 

@@ -20,10 +20,7 @@ import concurrent.futures as cf
 import hashlib
 import json
 import os
-import shutil
-import socket
 import threading
-import time
 import warnings
 from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
@@ -56,8 +53,7 @@ def _synthetic_meta(s) -> Dict[str, Any]:
           "range_m": float(s.range_m), "objects_per_scene": int(_cfg_get(s, "objects_per_scene", 24))}
 
 
-_LOCK_POLL_S = 0.2
-LOCK_TIMEOUT_ENV = "MAMBAKD_DATA_LOCK_TIMEOUT"   # seconds to wait for another host's generation
+LOCK_TIMEOUT_ENV = fileio.LOCK_TIMEOUT_ENV   # seconds to wait for another host's generation
 
 
 def _synthetic_ready(root: str, want: Dict[str, Any]) -> Tuple[bool, Optional[Dict[str, Any]]]:
@@ -75,70 +71,11 @@ def _synthetic_ready(root: str, want: Dict[str, Any]) -> Tuple[bool, Optional[Di
   return ok, have
 
 
-def _lock_owner_gone(lock: str) -> bool:
-  """True when `lock` was taken by a process of this host that no longer runs."""
-  try:
-    with open(lock) as f:
-      host, pid = f.read().split()[:2]
-    if host != socket.gethostname():
-      return False
-    os.kill(int(pid), 0)
-  except ProcessLookupError:
-    return True
-  except (OSError, ValueError):   # unreadable (being written) or not ours to signal: still held
-    return False
-  return False
-
-
 def _generate_locked(data_cfg, root: str, want: Dict[str, Any], progress: bool) -> None:
-  """Generates the synthetic set into `root` unless another process does (or did): the process that
-  creates `<root>.lock` first generates, the others wait until the dataroot is complete. A lock left
-  by a dead process of this host is taken over; one of another host is waited for up to
-  MAMBAKD_DATA_LOCK_TIMEOUT seconds (default 3600)."""
-  lock = f"{root}.lock"
-  timeout = float(os.environ.get(LOCK_TIMEOUT_ENV, "3600"))
-  deadline = time.monotonic() + timeout
-  os.makedirs(os.path.dirname(os.path.abspath(root)) or ".", exist_ok=True)
-  while True:
-    if _synthetic_ready(root, want)[0]:
-      return
-    try:
-      fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-    except FileExistsError:
-      if _lock_owner_gone(lock):
-        try:
-          os.remove(lock)
-        except FileNotFoundError:
-          pass
-        continue
-      if time.monotonic() > deadline:
-        raise TimeoutError(f"waited {timeout:.0f}s for another process to generate {root} (lock {lock}); "
-                           f"delete the lock if no process is generating it") from None
-      time.sleep(_LOCK_POLL_S)
-      continue
-    try:
-      os.write(fd, f"{socket.gethostname()} {os.getpid()}\n".encode())
-      os.close(fd)
-      if _synthetic_ready(root, want)[0]:   # finished while we were taking the lock
-        return
-      # Generate next to the target and rename, so no reader ever sees a half-written dataroot
-      # (table paths are relative to the dataroot); a stale one is moved aside first, then deleted.
-      tmp = f"{root}.tmp-{os.getpid()}"
-      shutil.rmtree(tmp, ignore_errors=True)
-      synthetic.generate_from_config(data_cfg, tmp, progress=progress)
-      old = None
-      if os.path.exists(root):
-        old = f"{root}.old-{os.getpid()}"
-        os.replace(root, old)
-      os.replace(tmp, root)
-      if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-      try:
-        os.remove(lock)
-      except FileNotFoundError:
-        pass
-    return
+  """Generates the synthetic set into `root` unless another process does (or did): one process
+  generates, the others wait until the dataroot is complete (`fileio.build_dir_locked`)."""
+  fileio.build_dir_locked(root, lambda: _synthetic_ready(root, want)[0],
+                          lambda tmp: synthetic.generate_from_config(data_cfg, tmp, progress=progress))
 
 
 def ensure_synthetic_root(data_cfg, workdir: str, progress: bool = True) -> Tuple[str, str]:
