@@ -19,13 +19,16 @@ def test_ladder_rungs_and_validation():
   for bad in ([0.5, 0.25], [0.0, 1.0], [1.5]):
     with pytest.raises(ValueError, match="ascending"):
       buckets.ladder(1000, bad)
-  assert buckets.rung_for(1, (256, 512)) == 256
-  assert buckets.rung_for(256, (256, 512)) == 256
-  assert buckets.rung_for(257, (256, 512)) == 512
-  assert buckets.rung_for(10_000, (256, 512)) == 512
+  assert buckets.rung_for(1, (256, 512), headroom=1.0) == 256
+  assert buckets.rung_for(256, (256, 512), headroom=1.0) == 256
+  assert buckets.rung_for(257, (256, 512), headroom=1.0) == 512
+  assert buckets.rung_for(10_000, (256, 512), headroom=1.0) == 512
+  # Voxel rungs keep VOXEL_HEADROOM x the real count (diffusion grows a stage's voxel set).
+  assert buckets.VOXEL_HEADROOM >= 1.8
+  assert buckets.rung_for(128, (256, 512)) == 256 and buckets.rung_for(129, (256, 512)) == 512
 
 
-def _random_batch(rng, b=2, v=1024, p=4096, counts=(300, 700), pcounts=(900, 2500)):
+def _random_batch(rng, b=2, v=1024, p=4096, counts=(150, 350), pcounts=(900, 2500)):
   batch = {
       "points": rng.normal(size=(b, p, 5)).astype(np.float32),
       "point_mask": np.zeros((b, p), bool), "point_voxel": np.full((b, p), -1, np.int32),
@@ -46,7 +49,7 @@ def test_bucket_batch_keeps_every_real_row():
   batch = _random_batch(rng)
   vr, pr = buckets.ladder(1024, [0.25, 0.5, 0.75, 1.0]), buckets.ladder(4096, [0.25, 0.5, 0.75, 1.0])
   out = buckets.bucket_batch(batch, vr, pr)
-  # Largest sample: 700 voxels -> rung 768; 2500 points -> rung 3072 (index 2): both at index 2.
+  # Largest sample: 350 voxels (x2 headroom: 700) -> rung 768; 2500 points -> rung 3072: index 2.
   assert out["voxel_coords"].shape == (2, 768, 3) and out["voxel_mask"].shape == (2, 768)
   assert out["points"].shape == (2, 3072, 5) and out["point_voxel"].shape == (2, 3072)
   for k in ("voxel_mask", "point_mask"):

@@ -46,7 +46,7 @@ WORKER = textwrap.dedent("""
     out, workdir, steps, die = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     pid, nproc = jax.process_index(), jax.process_count()
     N, V = %(n)d, 48
-    SIZES = [44 if i %% 4 == 0 else 26 for i in range(N)]   # real voxels: rung 48 or rung 32
+    SIZES = [20 if i %% 4 == 0 else 14 for i in range(N)]   # real voxels (x2 headroom): rung 48 or 32
 
     class Samples:
       # Per-index deterministic samples, cut to capacity buckets like data/pipeline.Dataset.
@@ -63,7 +63,7 @@ WORKER = textwrap.dedent("""
         b = {k: v[0] for k, v in make_batch(1000 * epoch + int(i), b=1, v=V).items()}
         rng = np.random.default_rng([epoch, int(i)])
         n = SIZES[int(i)]
-        self.stats["voxel_capacity_drops"] += int(n > 32)
+        self.stats["voxel_capacity_drops"] += int(n > 16)
         flat = rng.choice(int(np.prod(GRID)), size=n, replace=False)
         b["voxel_coords"][:] = 0
         b["voxel_coords"][:n] = np.stack(np.unravel_index(flat, GRID), -1)
@@ -258,13 +258,13 @@ def test_two_processes_killed_and_restarted_match_one_process(tmp_path, referenc
     # Agreed rungs: the global batch has the one-process batch's shape at every step.
     assert reps[0][f"{key}_shapes"] == reps[1][f"{key}_shapes"] == ref[f"{key}_shapes"][first:], key
   # The shares needed different rungs in some step (so the agreement was exercised).
-  sizes = [44 if i % 4 == 0 else 26 for i in range(N_SAMPLES)]
+  sizes = [20 if i % 4 == 0 else 14 for i in range(N_SAMPLES)]
   _, batches = _expected_shares(5, 2)
-  assert any((max(sizes[i] for i in b[:2]) > 32) != (max(sizes[i] for i in b[2:]) > 32) for b in batches)
+  assert any((max(sizes[i] for i in b[:2]) > 16) != (max(sizes[i] for i in b[2:]) > 16) for b in batches)
   assert {32, 48} <= set(ref["train_shapes"]), ref["train_shapes"]   # batches were cut to both rungs
   # The epoch's truncation count is the job's total (both processes' shares), as in one process.
   drops = [_epoch_counts(d / "train", 6) for d in (reference / ".." / "wd", wd)]
-  assert drops[0] == drops[1] == sum(sizes[i] > 32 for b in batches[3:] for i in b), drops
+  assert drops[0] == drops[1] == sum(sizes[i] > 16 for b in batches[3:] for i in b), drops
   # Final parameters: both processes hold the one-process parameters.
   for key in ("train", "distill"):
     want = _params(reference, key, 0)

@@ -22,6 +22,11 @@ import numpy as np
 __all__ = ["ladder", "rung_for", "rung_index", "bucket_batch", "ladders_from_config", "ROW_MULTIPLE"]
 
 ROW_MULTIPLE = 256  # rungs are multiples of this (keeps row counts friendly to groups and tiles)
+# A backbone stage holds as many voxel rows as its input, and voxel diffusion (4 copies of the top 20 %)
+# can grow a stage's set by up to 1.8x before z-merging: a voxel rung is picked for HEADROOM x the real
+# count. Measured: the real nuScenes frame's 7,783 voxels at rung 9,216 (1.18x) lost 2,536 voxels in
+# the backbone; 3,944 demo-geometry voxels at rung 6,912 (1.75x) lost none.
+VOXEL_HEADROOM = 2.0
 
 
 def ladder(max_capacity: int, fractions: Sequence[float], multiple: int = ROW_MULTIPLE) -> Tuple[int, ...]:
@@ -40,12 +45,9 @@ def ladder(max_capacity: int, fractions: Sequence[float], multiple: int = ROW_MU
   return tuple(sorted(rungs))
 
 
-def rung_for(n: int, rungs: Sequence[int]) -> int:
-  """The smallest rung >= n (the top rung when n exceeds every rung)."""
-  for r in rungs:
-    if n <= r:
-      return int(r)
-  return int(rungs[-1])
+def rung_for(n: int, rungs: Sequence[int], headroom: float = VOXEL_HEADROOM) -> int:
+  """The smallest rung >= headroom * n (the top rung when that exceeds every rung)."""
+  return int(rungs[rung_index(n, rungs, headroom)])
 
 
 def ladders_from_config(data_cfg) -> Optional[Tuple[Tuple[int, ...], Tuple[int, ...]]]:
@@ -54,8 +56,8 @@ def ladders_from_config(data_cfg) -> Optional[Tuple[Tuple[int, ...], Tuple[int, 
   fr = list(data_cfg.get("capacity_buckets", ()) or ())
   if not fr:
     return None
-  pairs = sorted({(rung_for(math.ceil(f * int(data_cfg.max_voxels)), ladder(int(data_cfg.max_voxels), fr)),
-                   rung_for(math.ceil(f * int(data_cfg.max_points)), ladder(int(data_cfg.max_points), fr)))
+  pairs = sorted({(rung_for(math.ceil(f * int(data_cfg.max_voxels)), ladder(int(data_cfg.max_voxels), fr), 1.0),
+                   rung_for(math.ceil(f * int(data_cfg.max_points)), ladder(int(data_cfg.max_points), fr), 1.0))
                   for f in fr + [1.0]})
   return tuple(v for v, _ in pairs), tuple(p for _, p in pairs)
 
@@ -66,18 +68,19 @@ def _used_rows(mask: np.ndarray) -> int:
   return int(any_row[-1]) + 1 if any_row.size else 0
 
 
-def rung_index(n: int, rungs: Sequence[int]) -> int:
-  """Index of the smallest rung >= n (the top rung when n exceeds every rung)."""
+def rung_index(n: int, rungs: Sequence[int], headroom: float = VOXEL_HEADROOM) -> int:
+  """Index of the smallest rung >= headroom * n (the top rung when that exceeds every rung)."""
+  need = math.ceil(float(headroom) * int(n))
   for i, r in enumerate(rungs):
-    if n <= r:
+    if need <= r:
       return i
   return len(rungs) - 1
 
 
 def bucket_batch(batch: Dict[str, np.ndarray], voxel_rungs: Sequence[int],
                  point_rungs: Optional[Sequence[int]] = None) -> Dict[str, np.ndarray]:
-  """A batch (data/batch.py) cut to the rung that holds its largest sample: V and P shrink, every
-  real voxel and point is kept, the rest of the batch is unchanged.
+  """A batch (data/batch.py) cut to the rung that holds its largest sample (voxels with
+  VOXEL_HEADROOM): V and P shrink, every real voxel and point is kept, the rest is unchanged.
 
   V and P move together (one rung index, the larger of the two needed), so a ladder of k rungs
   gives at most k shapes. An axis already shorter than its rung is left as it is."""
@@ -87,7 +90,7 @@ def bucket_batch(batch: Dict[str, np.ndarray], voxel_rungs: Sequence[int],
   if point_rungs is not None:
     if len(point_rungs) != len(voxel_rungs):
       raise ValueError(f"bucket_batch: {len(voxel_rungs)} voxel rungs but {len(point_rungs)} point rungs")
-    i = max(i, rung_index(_used_rows(np.asarray(batch["point_mask"])), point_rungs))
+    i = max(i, rung_index(_used_rows(np.asarray(batch["point_mask"])), point_rungs, headroom=1.0))
   v = int(voxel_rungs[i])
   if v < int(np.shape(batch["voxel_coords"])[1]):
     pv = np.asarray(batch["point_voxel"])
