@@ -1,6 +1,6 @@
 """CenterPoint baseline: sparse-convolution voxel encoder (submanifold res blocks, z-strided
 sparse convs; `mambakd_jax/models/sparse_conv_encoder.py`) -> height compression -> the same BEV
-backbone -> CenterHead (anchors §4).
+backbone -> CenterHead (OpenPCDet `pcdet/models/dense_heads/center_head.py`).
 
   python -m mambakd_jax.main --config configs/centerpoint.py:nuscenes --mode params
 """

@@ -1,4 +1,4 @@
-"""LION baseline (LION-Mamba, anchors §1.3): the teacher's deep branch alone, as bare LION blocks
+"""LION baseline (LION-Mamba, happinesslz/LION `lion_backbone_one_stride.py`): the teacher's deep branch alone, as bare LION blocks
 (no shallow branch, no MBB residual), same VFE / BEV backbone / TransFusion head.
 
   python -m mambakd_jax.main --config configs/lion.py:nuscenes --mode params

@@ -95,7 +95,7 @@ def mean_std(values: Sequence[float]) -> Dict[str, Optional[float]]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Pipeline layer: thin wrappers over mambakd_jax.pipeline (engineer F's train / distil / eval API).
+# Pipeline layer: thin wrappers over mambakd_jax.pipeline (train / distil / eval).
 # ---------------------------------------------------------------------------------------------
 
 

@@ -132,7 +132,7 @@ def _mamba(c, d_state=16, d_conv=4, expand=2):
 
 
 def _backbone3d_reference(b):
-  """Closed-form parameter count of MambaBackbone3D from the spec (anchors §1.3-1.8, Fig. 2)."""
+  """Closed-form parameter count of MambaBackbone3D from the spec (LION's blocks, paper Fig. 2)."""
   c = int(b.feature_dim)
   layer = 2 * _mamba(c, int(b.d_state), int(b.d_conv), int(b.expand))
   merge = 27 * c * c + 4 * c                  # subm conv (no bias) + 2 LayerNorms

@@ -19,7 +19,9 @@ teacher-guided init (`sparsekd_init`) and label KD (`merge_teacher_labels`, `lab
 the step) live here too; `sparsekd_options(config)` reads their knobs for the pipeline.
 
 BEV maps are `(B, H, W, C)` covering `config.data.point_cloud_range` (cell size = range / size, so
-any map resolution works). Facts about each method come from /work/shared/notes/kd-baselines.md.
+any map resolution works). Each method follows its public code: CVMI-Lab/SparseKD
+(`pcdet/models/kd_heads/`, FitNet / Mimic / FG / logit KD / SparseKD), RunpeiDong/PointDistiller,
+hyeon-jo/interchange-transfer-KD (itKD), twangnh/Distilling-Object-Detectors (FG), adri-romsor/FitNets.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Host-side numpy reimplementation of the nuScenes detection evaluation (`DetectionEval`).
 
-The algorithm follows nuscenes-devkit 1.2.0 with the `detection_cvpr_2019` config (facts in
-`shared/notes/nuscenes-devkit.md`): range / zero-point / bike-rack filtering, greedy centre-distance
+The algorithm follows nuscenes-devkit 1.2.0 with the `detection_cvpr_2019` config (nutonomy/nuscenes-devkit
+`python-sdk/nuscenes/eval/detection/` `evaluate.py`, `algo.py`, `data_classes.py`): range / zero-point / bike-rack filtering, greedy centre-distance
 matching per class and threshold, 101-point plain linear interpolation of precision, AP with
 min_recall / min_precision clipping, TP errors at 2 m with the class exceptions, and NDS.
 

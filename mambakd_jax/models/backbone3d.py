@@ -1,7 +1,7 @@
 """Sparse 3D backbones: LION layers and blocks, the paper's multi-branch block (MBB), the
 multi-branch Mamba teacher backbone, and the CenterPoint-style sparse-conv encoder (re-exported).
 
-Paper §III-B / Fig. 2, anchors §1.3-1.10:
+Paper §III-B / Fig. 2; LION layers and blocks as in happinesslz/LION `pcdet/models/backbones_3d/lion_backbone_one_stride.py`:
 
 * `LIONLayer` ("Mamba layer", Fig. 2b): for each direction in ("x", "y"): sort the voxels in
   LION's window order, cut them into fixed groups of `group_size`, run a bidirectional

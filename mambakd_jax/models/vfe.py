@@ -1,4 +1,5 @@
-"""Dynamic voxel feature encoder (LION / OpenPCDet DynamicVoxelVFE with PFNLayerV2, anchors §1.2).
+"""Dynamic voxel feature encoder (LION / OpenPCDet DynamicVoxelVFE with PFNLayerV2:
+OpenPCDet `pcdet/models/backbones_3d/vfe/dynamic_voxel_vfe.py` and `dynamic_pillar_vfe.py`).
 
 Per point: [raw F features, xyz - mean xyz of its voxel, xyz - voxel centre] (F + 6 channels).
 PFN 1: Linear(F+6 -> num_filters[0] // 2, no bias) + BatchNorm + ReLU, concatenated with the

@@ -1,5 +1,5 @@
-"""Height compression of sparse voxels into a dense BEV map (LION / OpenPCDet HeightCompression,
-anchors §1.10) and the voxel -> BEV cell lookup."""
+"""Height compression of sparse voxels into a dense BEV map (OpenPCDet / LION
+`pcdet/models/backbones_2d/map_to_bev/height_compression.py`) and the voxel -> BEV cell lookup."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Voxel merging (downsampling + sum pooling), voxel diffusion and LION's PatchMerging3D /
-PatchExpanding3D modules (anchors §1.8-1.9), on padded arrays with masks.
+PatchExpanding3D modules (happinesslz/LION `pcdet/models/backbones_3d/lion_backbone_one_stride.py`), on padded arrays with masks.
 """
 
 from __future__ import annotations

@@ -132,7 +132,7 @@ def plot_val_curve(history: List[Dict[str, float]], path: str, title: str = "val
   if not history:
     return None
   try:
-    from mambakd_jax.eval import plots  # engineer D's plotting helpers
+    from mambakd_jax.eval import plots
     fn = getattr(plots, "plot_validation_curve", None)
   except Exception:
     fn = None
