@@ -57,12 +57,13 @@ def run_reduce(s_cfg, t_cfg, teacher_variables, train_ds, steps: int, reduce: st
   p_params = kd_step.init_projector(proj, s_fns.apply, s_vars, ex, k_rng, spec.feature_source)
   state = loop.create_state(cfg.train, s_vars, total, s_rng, {"projector": p_params})
 
+  teacher_fwd = kd_step.teacher_forward(t_fns)
+
   @jax.jit
   def weighted_grad(state, teacher_variables, batch, w):
     """Gradient of w . (L_gt, alpha L_feat, beta L_head): one compile serves every term and the step."""
-    rng, step_rng = jax.random.split(state.rng)   # the rng use of make_distill_step
-    t_out, _ = t_fns.apply(teacher_variables, batch, False, step_rng)
-    t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
+    rng, step_rng = jax.random.split(state.rng)   # the rng use of make_distill_step_on_outputs
+    t_out = teacher_fwd(teacher_variables, batch)
     p_rng = jax.random.fold_in(step_rng, 101)
 
     def loss_of(params):
