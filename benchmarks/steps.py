@@ -11,9 +11,12 @@ first `--batches` batches of the training sampler; every capacity rung those bat
 compiled (lazily, as in training) and the step time is the mean over the batches of the best of
 `--repeats` runs. Variants:
 
-  baseline: one static capacity (config.data.capacity_buckets = []) and one MambaBlock per
-            direction (backbone3d.stack_directions = False): the code before capacity buckets.
-  current:  the configs as they are.
+  baseline:   one static capacity (config.data.capacity_buckets = []), one MambaBlock per
+              direction (backbone3d.stack_directions = False) and the pure-JAX "fused" scan:
+              the code before capacity buckets.
+  fused_scan: the configs as they are, but the pure-JAX "fused" scan instead of the native
+              CPU kernel "auto" picks (ops/scan_cpu.py).
+  current:    the configs as they are.
 
 Roofline: FLOPs and bytes accessed of each compiled step from XLA's cost analysis, the achieved
 GFLOP/s and GB/s, next to this machine's measured f32 matmul peak and copy bandwidth (both measured
@@ -36,13 +39,16 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "current")
+VARIANTS = ("baseline", "fused_scan", "current")
 
 
 def _apply_variant(cfg, variant: str) -> None:
   if variant == "baseline":
     cfg.data.capacity_buckets = []
     cfg.model.backbone3d.stack_directions = False
+    cfg.model.backbone3d.scan_method = "fused"
+  elif variant == "fused_scan":
+    cfg.model.backbone3d.scan_method = "fused"
   elif variant != "current":
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
@@ -254,10 +260,11 @@ def main() -> None:
             f"objects {[v['objects'] for v in r['rungs'].values()]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    if (step, "baseline") in by and (step, "current") in by:
-      b, c = by[(step, "baseline")], by[(step, "current")]
-      print(f"{step:8s} speed-up {b['step_s'] / c['step_s']:.2f}x, compile {b['compile_s_max']:.0f} -> "
-            f"{c['compile_s_max']:.0f} s")
+    for base in ("baseline", "fused_scan"):
+      if (step, base) in by and (step, "current") in by:
+        b, c = by[(step, base)], by[(step, "current")]
+        print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "
+              f"{b['compile_s_max']:.0f} -> {c['compile_s_max']:.0f} s")
   if args.json:
     with open(args.json + ".tmp", "w") as f:
       json.dump(rows, f, indent=1)

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from mambakd_jax.ops import scan as scan_lib
 from mambakd_jax.ops.scan import selective_scan
 
-METHODS = ("sequential", "associative", "fused")
+METHODS = ("sequential", "associative", "fused", "native")
 
 
 def naive_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
@@ -185,7 +185,7 @@ def test_gradients_of_all_inputs_match_sequential(reverse):
 
   args = [x[k] for k in names]
   ref = jax.jit(jax.grad(partial(loss, "sequential"), argnums=tuple(range(8))))(*args)
-  for method in ("associative", "fused"):
+  for method in ("associative", "fused", "native"):
     g = jax.jit(jax.grad(partial(loss, method), argnums=tuple(range(8))))(*[x[k] for k in names])
     for k, a, b in zip(names, ref, g):
       np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5,
@@ -226,7 +226,8 @@ def test_bfloat16_inputs_return_bfloat16():
 
 
 def test_auto_method_by_backend():
-  assert scan_lib.default_method("cpu") == "fused"
+  from mambakd_jax.ops import scan_cpu
+  assert scan_lib.default_method("cpu") == ("native" if scan_cpu.available() else "fused")
   assert scan_lib.default_method("gpu") == "associative"
   assert scan_lib.default_method("tpu") == "associative"
   rng = np.random.default_rng(4)
@@ -313,7 +314,7 @@ def test_per_row_A_matches_naive_and_per_row_gradients(reverse):
   ref = np.concatenate([naive_scan(x["u"][b:b + 1], x["delta"][b:b + 1], a_rows[b], x["B"][b:b + 1],
                                    x["C"][b:b + 1], mask=mask[b:b + 1], **dict(kw, z=x["z"][b:b + 1]))
                         for b in range(3)])
-  for method in ("sequential", "associative", "fused"):
+  for method in ("sequential", "associative", "fused", "native"):
     y = selective_scan(x["u"], x["delta"], a_rows, x["B"], x["C"], mask=mask, method=method, **kw)
     np.testing.assert_allclose(np.asarray(y), ref, rtol=1e-4, atol=1e-5, err_msg=method)
 

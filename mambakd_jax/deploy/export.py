@@ -139,10 +139,26 @@ def export_predict_fn(predict_fn: Callable, metadata: Mapping[str, Any], out_dir
   return out_dir
 
 
+def portable_config(config: Any) -> Any:
+  """`config` with scan_method "fused" where "auto" / "native" would pick the native CPU kernel."""
+  from mambakd_jax.ops import scan
+  method = str(config.model.backbone3d.get("scan_method", "auto"))
+  if method == "native" or (method == "auto" and scan.default_method() == "native"):
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+      config.model.backbone3d.scan_method = "fused"
+  return config
+
+
 def export_detector(config: Any, variables: Mapping[str, Any], out_dir: str,
                     platforms: Optional[Sequence[str]] = None, **extra_metadata: Any) -> str:
-  """Exports the configured detector with `variables` ({"params", "batch_stats"?}) baked in."""
+  """Exports the configured detector with `variables` ({"params", "batch_stats"?}) baked in.
+
+  The artifact holds only portable StableHLO: where the selective scan would run the native CPU
+  kernel (a custom call that an artifact cannot carry), it is exported with the pure-JAX "fused"
+  scan (the same math)."""
   variables = jax.tree.map(jnp.asarray, dict(variables))
+  config = portable_config(config)
   return export_predict_fn(detector_predict_fn(config, variables),
                            metadata_from_config(config, **extra_metadata), out_dir, platforms)
 

@@ -35,7 +35,11 @@ Methods:
                 Forward-mode (jvp) is not defined for it; use "sequential" for that. With a
                 mask and >= 32 rows, the rows run in up to 4 slabs and a slab with no unmasked
                 position is skipped (`num_row_slabs`): LION's unused groups cost nothing.
-  "auto"        "fused" on CPU, "associative" on GPU/TPU.
+  "native"      CPU: the recurrence and its adjoint as a C++ kernel registered with XLA's FFI
+                (`ops/scan_cpu.py`, built on first use), with the rest (dt, epilogue, row
+                slabs) as "fused". float32; other dtypes run "fused".
+  "auto"        "native" on CPU (or "fused" where the kernel cannot be built), "associative" on
+                GPU/TPU.
   "pallas"      a Pallas kernel for the Triton GPU backend (`ops/scan_pallas.py`): one program per
                 (row, channel block) holds its state in registers over an in-kernel loop over L;
                 custom-VJP backward from states saved per chunk. Interpret mode on CPU (tests).
@@ -50,7 +54,7 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-METHODS = ("auto", "sequential", "associative", "fused", "pallas")
+METHODS = ("auto", "sequential", "associative", "fused", "native", "pallas")
 _ASSOC_CHUNK = 128
 _FUSED_CHUNK = 128          # most steps per fused-backward chunk
 _FUSED_CHUNK_ELEMS = 1 << 22  # target chunk * batch * d_state * d_inner (16 MiB of f32 states)
@@ -300,6 +304,43 @@ def _fused_full_bwd(softplus, reverse, chunk, res, g_out):
 _fused_full.defvjp(_fused_full_fwd, _fused_full_bwd)
 
 
+def _rows_a(A, b):
+  """A (d, n) or (b, d, n) -> (b, n, d), the native kernel's state-major layout."""
+  return jnp.broadcast_to(_a_state_major(A), (b, A.shape[-1], A.shape[-2]))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(9, 10, 11))
+def _native_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
+  """As `_fused_full`, with the recurrence and its adjoint in the native kernel (`ops/scan_cpu.py`)."""
+  from mambakd_jax.ops import scan_cpu
+  dt = _prep_dt(delta, delta_bias, keep, softplus)
+  y, _ = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse)
+  return _epilogue(y, u, D, z, keep)
+
+
+def _native_full_fwd(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
+  from mambakd_jax.ops import scan_cpu
+  dt = _prep_dt(delta, delta_bias, keep, softplus)
+  y_core, starts = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse)
+  return _epilogue(y_core, u, D, z, keep), (u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts)
+
+
+def _native_full_bwd(softplus, reverse, chunk, res, g_out):
+  from mambakd_jax.ops import scan_cpu
+  u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts = res
+  _, epi_vjp = jax.vjp(lambda y, u_, d_, z_: _epilogue(y, u_, d_, z_, keep), y_core, u, D, z)
+  dy, du_epi, d_d, d_z = epi_vjp(g_out)
+  dt, prep_vjp = jax.vjp(lambda de, bi: _prep_dt(de, bi, keep, softplus), delta, delta_bias)
+  du, ddt, d_a, d_b, d_c = scan_cpu.core_bwd(u, dt, _rows_a(A, u.shape[0]), B, C, dy, starts, reverse)
+  d_a = jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)
+  d_delta, d_bias = prep_vjp(ddt)
+  d_keep = None if keep is None else jnp.zeros_like(keep)
+  return du + du_epi, d_delta, d_a, d_b, d_c, d_d, d_z, d_bias, d_keep
+
+
+_native_full.defvjp(_native_full_fwd, _native_full_bwd)
+
+
 def fused_chunk(batch: int, length: int, d_state: int, d_inner: int) -> int:
   """Steps per chunk of the fused backward: the largest power of two in [8, _FUSED_CHUNK] with
   chunk * batch * d_state * d_inner <= _FUSED_CHUNK_ELEMS, at most L. The backward stores the
@@ -358,13 +399,14 @@ def num_row_slabs(batch: int, masked: bool) -> int:
   return 1 if not masked else max(1, min(_MAX_SLABS, int(batch) // _SLAB_MIN_ROWS))
 
 
-def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse):
+def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
+                                full=_fused_full):
   """`_fused_full` over row slabs, skipping slabs whose rows are all masked (their output is 0,
   exactly what the full scan gives there; gradients through skipped slabs are 0 too)."""
   b, length, d = u.shape
   k = num_row_slabs(b, keep is not None)
   if k == 1:
-    return _fused_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
+    return full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
                        fused_chunk(b, length, A.shape[-1], d))
   rows = -(-b // k)
   pad = rows * k - b
@@ -385,7 +427,7 @@ def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softp
     a = x["A"] if per_row_a else A
 
     def run(_):
-      return _fused_full(x["u"], x["delta"], a, x["B"], x["C"], D, x["z"], delta_bias, x["keep"],
+      return full(x["u"], x["delta"], a, x["B"], x["C"], D, x["z"], delta_bias, x["keep"],
                          softplus, reverse, chunk)
 
     return jax.lax.cond(jnp.any(x["keep"] > 0), run, lambda _: jnp.zeros_like(x["u"]), None)
@@ -395,9 +437,13 @@ def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softp
 
 
 def default_method(backend: Optional[str] = None) -> str:
-  """The method "auto" resolves to on `backend` (default: jax's default backend)."""
+  """The method "auto" resolves to on `backend` (default: jax's default backend): on CPU the
+  native kernel when it builds (`ops/scan_cpu.py`), else "fused"; "associative" on GPU / TPU."""
   backend = backend or jax.default_backend()
-  return "fused" if backend == "cpu" else "associative"
+  if backend != "cpu":
+    return "associative"
+  from mambakd_jax.ops import scan_cpu
+  return "native" if scan_cpu.available() else "fused"
 
 
 def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
@@ -420,7 +466,7 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     delta_softplus: apply softplus to delta (+ bias).
     mask: optional (batch, L) bool; False positions are inert and output 0.
     reverse: scan from the last position to the first.
-    method: "auto" | "sequential" | "associative" | "fused" | "pallas".
+    method: "auto" | "sequential" | "associative" | "fused" | "native" | "pallas".
 
   Returns:
     y: (batch, L, d_inner) in u's dtype.
@@ -428,18 +474,21 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
   _check_inputs(u, delta, A, B, C, D, z, delta_bias, mask, method)
   if method == "auto":
     method = default_method()
+  cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
+  if method == "native" and cdt != jnp.float32:
+    method = "fused"  # the native kernel is float32; float64 (x64 tests) runs the same math in JAX
   if u.shape[1] == 0:
     return jnp.zeros_like(u)
   if method == "pallas":
     from mambakd_jax.ops.scan_pallas import selective_scan_pallas  # imports Pallas only when used
     return selective_scan_pallas(u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus),
                                  mask=mask, reverse=bool(reverse))
-  cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
-  if method == "fused":
+  if method in ("fused", "native"):
     cast = lambda x: None if x is None else x.astype(cdt)
     keep = None if mask is None else mask.astype(cdt)
     y = _fused_skipping_empty_slabs(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
-                                    cast(delta_bias), keep, bool(delta_softplus), bool(reverse))
+                                    cast(delta_bias), keep, bool(delta_softplus), bool(reverse),
+                                    full=_native_full if method == "native" else _fused_full)
     return y.astype(u.dtype)
   dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
   uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)

@@ -1,0 +1,126 @@
+"""The selective-scan recurrence as a native XLA:CPU kernel (XLA FFI), built on first use.
+
+`csrc/scan_cpu.cc` holds two FFI handlers: the forward recurrence (which also returns the state
+entering every chunk of 64 steps) and its adjoint (the same math as `scan._fused_bwd`, each
+chunk's states and decays recomputed from its saved state). They keep one (d_inner, d_state)
+state per row in cache for the whole sequence and split rows over threads, so a step costs a few
+vector instructions instead of a dozen XLA kernels. `selective_scan(..., method="native")` uses
+them for float32; "auto" picks them on CPU when they build.
+
+The library is compiled once per source / compiler / CPU with the system C++ compiler
+(`$CXX`, else `c++`; jaxlib ships the FFI headers) into ~/.cache/mambakd_jax/native (or
+$MAMBAKD_NATIVE_DIR), atomically, and registered with XLA as custom-call targets. Where that
+fails (no compiler), `available()` is False with the reason in `unavailable_reason()`, and "auto"
+stays on the pure-JAX "fused" method.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+from typing import Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "library_path"]
+
+_SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "scan_cpu.cc")
+_FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=256", "-fno-math-errno", "-fno-trapping-math",
+          "-std=c++17", "-shared",
+          "-fPIC", "-pthread")
+_TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd"}
+DIR_ENV = "MAMBAKD_NATIVE_DIR"
+DISABLE_ENV = "MAMBAKD_NO_NATIVE"   # "1": never build or use the native kernel
+
+
+def _cpu_id() -> str:
+  try:
+    with open("/proc/cpuinfo") as f:
+      lines = [l for l in f if l.startswith(("model name", "flags"))]
+    return "".join(sorted(set(lines)))
+  except OSError:
+    return platform.processor()
+
+
+def library_path(cxx: str) -> str:
+  """Where the library for this source, compiler, flags and CPU lives."""
+  with open(_SRC, "rb") as f:
+    src = f.read()
+  key = hashlib.sha256(src + " ".join((cxx,) + _FLAGS).encode() + _cpu_id().encode()
+                       + jax.ffi.include_dir().encode()).hexdigest()[:16]
+  root = os.environ.get(DIR_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "mambakd_jax", "native")
+  return os.path.join(root, f"scan_cpu-{key}.so")
+
+
+@functools.lru_cache(maxsize=None)
+def _load() -> Tuple[Optional[ctypes.CDLL], str]:
+  """(library, "") after building and registering it, or (None, reason)."""
+  if os.environ.get(DISABLE_ENV, "") == "1":
+    return None, f"disabled by {DISABLE_ENV}=1"
+  cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+  if not cxx:
+    return None, "no C++ compiler found (set $CXX)"
+  path = library_path(cxx)
+  if not os.path.exists(path):
+    from mambakd_jax.fileio import atomic_path
+    try:
+      with atomic_path(path) as tmp:
+        cmd = [cxx, *_FLAGS, "-I", jax.ffi.include_dir(), _SRC, "-o", tmp]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+          raise RuntimeError((p.stderr.strip().splitlines() or ["?"])[-1])
+    except (OSError, RuntimeError) as e:
+      return None, f"building {os.path.basename(_SRC)} failed: {e}"
+  try:
+    lib = ctypes.cdll.LoadLibrary(path)
+    for name, sym in _TARGETS.items():
+      jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, sym)), platform="cpu")
+  except (OSError, AttributeError) as e:
+    return None, f"loading {path} failed: {e}"
+  return lib, ""
+
+
+def available() -> bool:
+  """True when the native kernel is built and registered (builds it on the first call)."""
+  return _load()[0] is not None
+
+
+def unavailable_reason() -> str:
+  return _load()[1]
+
+
+def _require():
+  lib, why = _load()
+  if lib is None:
+    raise RuntimeError(f"selective_scan method 'native' is unavailable: {why}")
+
+
+CHUNK = 64  # kChunk of csrc/scan_cpu.cc: steps between saved states
+
+
+def core_fwd(u, dt, A, B, C, reverse: bool):
+  """(y (R, L, D), starts (R, ceil(L / CHUNK), N, D)): the recurrence's output and the state entering
+  each chunk (the backward's residual). u, dt (R, L, D), A (R, N, D) (state-major), B, C (R, L, N),
+  float32."""
+  _require()
+  r, length, d = u.shape
+  n = B.shape[-1]
+  outs = (jax.ShapeDtypeStruct(u.shape, jnp.float32),
+          jax.ShapeDtypeStruct((r, -(-length // CHUNK), n, d), jnp.float32))
+  return jax.ffi.ffi_call("mambakd_scan_fwd", outs, vmap_method="sequential")(
+      u, dt, A, B, C, reverse=np.int64(bool(reverse)))
+
+
+def core_bwd(u, dt, A, B, C, dy, starts, reverse: bool):
+  """(du, ddt, dA, dB, dC) of sum(dy * y) for y = core_fwd(...)[0]; dA per row (R, N, D)."""
+  _require()
+  outs = tuple(jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (u, dt, A, B, C))
+  return jax.ffi.ffi_call("mambakd_scan_bwd", outs, vmap_method="sequential")(
+      u, dt, A, B, C, dy, starts, reverse=np.int64(bool(reverse)))

@@ -1,0 +1,72 @@
+"""The native XLA:CPU selective-scan kernel (`ops/scan_cpu.py`) against the naive numpy loop and the
+sequential reference: many chunks with a ragged last one, masks, reverse, per-row A, the
+multi-threaded row split, and the fall-back when it is switched off."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mambakd_jax.ops import scan_cpu
+from mambakd_jax.ops.scan import selective_scan
+
+from test_scan import make_inputs, naive_scan
+
+
+def test_builds_where_a_compiler_exists():
+  if not (os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")):
+    pytest.skip("no C++ compiler on this machine")
+  assert scan_cpu.available(), scan_cpu.unavailable_reason()
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+@pytest.mark.parametrize("rows,length,d_inner,per_row", [(3, 150, 5, False), (64, 130, 32, True)])
+def test_native_matches_naive_and_sequential_grads(reverse, rows, length, d_inner, per_row):
+  """L spans 3 chunks of 64 (the last ragged); (64, 130, 32, 16) runs the rows on 2+ threads."""
+  if not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  rng = np.random.default_rng(rows + length)
+  x, mask = make_inputs(rng, rows, length, d_inner, 16, with_mask=True)
+  if per_row:
+    x["A"] = -rng.uniform(0.2, 2.0, (rows, d_inner, 16)).astype(np.float32)
+  kw = dict(delta_softplus=True, mask=mask, reverse=reverse)
+  y = selective_scan(**x, **kw, method="native")
+  if per_row:
+    row = lambda b: {k: (v[b] if k == "A" else v[b:b + 1] if np.ndim(v) == 3 else v) for k, v in x.items()}
+    ref = np.concatenate([naive_scan(**row(b), delta_softplus=True, mask=mask[b:b + 1], reverse=reverse)
+                          for b in range(0, rows, 16)])
+    got = np.asarray(y)[::16]
+  else:
+    ref, got = naive_scan(**x, **kw), np.asarray(y)
+  np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)
+  names = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+
+  def loss(method, *args):
+    out = selective_scan(*args[:5], D=args[5], z=args[6], delta_bias=args[7], method=method, **kw)
+    return jnp.sum(jnp.sin(out))
+
+  grads = {m: jax.jit(jax.grad(lambda *a, m=m: loss(m, *a), argnums=tuple(range(8))))(*[x[k] for k in names])
+           for m in ("sequential", "native")}
+  for k, a, b in zip(names, grads["native"], grads["sequential"]):
+    scale = float(np.max(np.abs(np.asarray(b)))) + 1e-6
+    np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=k)
+
+
+def test_switched_off_falls_back_to_fused():
+  code = ("from mambakd_jax.ops import scan, scan_cpu; "
+          "print(scan.default_method('cpu'), scan_cpu.available(), scan_cpu.unavailable_reason())")
+  out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, MAMBAKD_NO_NATIVE="1"),
+                       capture_output=True, text=True, check=True).stdout.split()
+  assert out[:2] == ["fused", "False"] and "MAMBAKD_NO_NATIVE" in " ".join(out)
+
+
+def test_unavailable_native_gives_one_clear_error(monkeypatch):
+  monkeypatch.setattr(scan_cpu, "_load", lambda: (None, "no C++ compiler found (set $CXX)"))
+  x, _ = make_inputs(np.random.default_rng(0), 1, 4, 2, 2)
+  with pytest.raises(RuntimeError, match="method 'native' is unavailable: no C\\+\\+ compiler"):
+    selective_scan(**x, method="native")
