@@ -24,7 +24,7 @@ import subprocess
 import sys
 import time
 
-METHODS = ("sequential", "associative", "fused", "auto")
+METHODS = ("sequential", "associative", "fused", "native", "auto")
 
 
 def _worker(args: argparse.Namespace) -> None:

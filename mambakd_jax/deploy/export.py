@@ -142,7 +142,11 @@ def export_predict_fn(predict_fn: Callable, metadata: Mapping[str, Any], out_dir
 def portable_config(config: Any) -> Any:
   """`config` with scan_method "fused" where "auto" / "native" would pick the native CPU kernel."""
   from mambakd_jax.ops import scan
-  method = str(config.model.backbone3d.get("scan_method", "auto"))
+  model = config.get("model") if hasattr(config, "get") else None
+  b3d = model.get("backbone3d") if model is not None and hasattr(model, "get") else None
+  if b3d is None:
+    return config
+  method = str(b3d.get("scan_method", "auto"))
   if method == "native" or (method == "auto" and scan.default_method() == "native"):
     config = config.copy_and_resolve_references()
     with config.unlocked():
