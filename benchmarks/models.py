@@ -29,7 +29,6 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import numpy as np  # noqa: E402
 
 from mambakd_jax.bench import complexity as cx  # noqa: E402
 

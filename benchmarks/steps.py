@@ -114,7 +114,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
   import jax.numpy as jnp
   import numpy as np
   from mambakd_jax.train import loop
-  from mambakd_jax.pipeline import datasets, load_config_file, teacher_config, example_batch
+  from mambakd_jax.pipeline import datasets, load_config_file, example_batch
 
   t_cfg = load_config_file("teacher", scale)
   s_cfg = load_config_file(student, scale)

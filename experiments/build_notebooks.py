@@ -158,7 +158,7 @@ shape = spatial_shape(d.point_cloud_range, d.voxel_size)
 V = batch["voxel_coords"].shape[1]
 coords = np.concatenate([np.zeros((V, 1), np.int32), batch["voxel_coords"][0]], 1)
 '''),
-      md("## Voxels inside the GT boxes\n\nA voxel is selected when its centre lies inside one of its sample's GT boxes (rotated, 3D)."),
+      md("## Voxels inside the GT boxes\n\nA voxel is selected when its cell overlaps one of its sample's GT boxes: its BEV cell meets the rotated box footprint and its z-extent meets the box's."),
       code(r'''
 vox = SparseVoxels(jnp.zeros((V, 1)), jnp.asarray(coords), jnp.asarray(batch["voxel_mask"][0]), shape, 1)
 gt_boxes, gt_mask = jnp.asarray(batch["gt_boxes"]), jnp.asarray(batch["gt_mask"])

@@ -288,10 +288,6 @@ def mode_eval(config, workdir: str) -> Dict[str, Any]:
 
 
 def mode_predict(config, workdir: str, points_path: Optional[str]) -> Dict[str, Any]:
-  import jax
-  import numpy as np
-  from mambakd_jax.bench.complexity import frame_batch
-  from mambakd_jax.train import loop
   if not points_path:
     raise ValueError("--mode predict needs --points FILE (.pcd.bin, .bin, .npy or .csv)")
   # Everything that can fail on the inputs is checked before the model is loaded or compiled.

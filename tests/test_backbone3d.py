@@ -4,7 +4,6 @@ References are independent: numpy orderings / loops, direct MambaBlock calls on 
 sequences, dense numpy convolutions, and re-running the same voxels with extra padding rows.
 """
 
-import math
 
 import jax
 import jax.numpy as jnp

@@ -7,7 +7,6 @@ detector: the loss of one batch).
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import math
-import os
 import time
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
@@ -20,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mambakd_jax.data.batch import BATCH_KEYS
 from mambakd_jax.data.voxelize import voxelize
 
 __all__ = ["count_params", "measure_complexity", "make_point_batch", "load_points", "synthetic_frame",

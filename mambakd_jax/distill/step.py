@@ -9,11 +9,9 @@ state (`state.params = {"detector": ..., "projector": ...}`), so one optimizer u
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 import jax
-import jax.numpy as jnp
-import optax
 
 from mambakd_jax.distill import losses as kdl
 from mambakd_jax.models.outputs import DetectorOutput
@@ -23,16 +21,17 @@ from mambakd_jax.train.state import TrainState, global_norm
 
 @dataclasses.dataclass(frozen=True)
 class DistillSpec:
-  """Static settings of the KD losses (from config.distill and config.data / config.model)."""
+  """Static settings of the KD losses (from config.distill and config.data / config.model). The
+  geometry (voxel_size, point_cloud_range) has no default: it is the data's."""
 
+  voxel_size: Tuple[float, float, float]
+  point_cloud_range: Tuple[float, ...]
   alpha: float = 1.0
   beta: float = 0.5
   box_aware: bool = True
   feature_source: str = "final"
   feature_reduce: str = "sum"
   head_weights: Tuple[Tuple[str, float], ...] = (("cls", 1.0), ("reg", 1.0), ("hm", 1.0))
-  voxel_size: Tuple[float, float, float] = (0.4, 0.4, 0.25)
-  point_cloud_range: Tuple[float, ...] = (-25.6, -25.6, -3.0, 25.6, 25.6, 1.0)
   head_type: str = "transfusion"
   head_stride: float = 2.0
   min_iou: float = 0.0

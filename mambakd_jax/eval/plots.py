@@ -7,7 +7,6 @@ returns its path.
 
 from __future__ import annotations
 
-import os
 from typing import Any, Mapping, Optional, Sequence, Tuple
 
 import numpy as np

@@ -224,8 +224,7 @@ class MambaBlock(nn.Module):
     a = jnp.broadcast_to(jnp.stack([fwd[4], bwd[4]])[None], (g, 2) + fwd[4].shape)
     a = a.reshape((2 * g,) + fwd[4].shape)
     m = None if mask is None else interleave(mask, flip(mask))
-    y = selective_scan(u, delta, a, b_mat, c_mat, None, None, None, True, mask=m,
-                       method=self.scan_method)
+    y = selective_scan(u, delta, a, b_mat, c_mat, delta_softplus=True, mask=m, method=self.scan_method)
     pair = lambda t: t.reshape((g, 2) + t.shape[1:])
     y = pair(y) + pair(u) * jnp.stack([fwd[5], bwd[5]]).astype(u.dtype)[None, :, None, :]
     out = (y[:, 0] + flip(y[:, 1])) * jax.nn.silu(z)

@@ -33,7 +33,6 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from mambakd_jax.train import logging as tlog
 from mambakd_jax.train import sharding

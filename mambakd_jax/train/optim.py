@@ -18,7 +18,7 @@ s = 0, i.e. LR/div and beta1 = moms[0]), matching OpenPCDet which calls `lr_sche
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
