@@ -28,6 +28,14 @@ LIVOX_CLASSES = ("Pedestrian", "Car", "Motorcyclist")
 SCALES = ("demo", "nuscenes", "livox", "tiny")
 
 
+def knob(cfg, key: str, default):
+  """cfg[key] when the (Config)dict has it, else `default` (attribute lookup for other objects)."""
+  try:
+    return cfg[key] if key in cfg else default
+  except TypeError:
+    return getattr(cfg, key, default)
+
+
 def _data_config(scale: str) -> ml_collections.ConfigDict:
   d = ml_collections.ConfigDict()
   d.name = "synthetic"            # synthetic | nuscenes | custom
@@ -313,6 +321,9 @@ def _distill_config() -> ml_collections.ConfigDict:
   k.alpha = 1.0                     # weight of the box-aware Mamba feature KD
   k.beta = 0.5                      # weight of the head KD
   k.box_aware = True                # False: the "naive" all-voxel variant
+  k.box_source = "gt"               # KD regions: "gt" boxes (the paper), "teacher" detections scoring
+                                    #   >= teacher_box_score (no labels needed), or their "union"
+  k.teacher_box_score = 0.3
   k.projector = "mamba"             # mamba | mlp | transformer | conv1x1
   k.feature_source = "final"        # "final" or "block<i>" (output of backbone block i)
   k.feature_reduce = "sum"          # L_KD^Mamba per voxel: "sum" over channels (the printed equation) or

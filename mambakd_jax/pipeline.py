@@ -294,7 +294,8 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
       return loop.create_state(config.train, s_vars, total, s_rng, {"projector": p_params})
     fn = None  # two executables: the frozen teacher's forward and the student's KD step
     t_fwd = kd_step.teacher_forward(t_fns)
-    on_outputs = kd_step.make_distill_step_on_outputs(s_fns, proj, spec, lr_fn)
+    on_outputs = kd_step.make_distill_step_on_outputs(
+        s_fns, proj, spec, lr_fn, t_fns.decode if spec.box_source != "gt" else None)
   else:
     from mambakd_jax.distill import baselines
     kd = baselines.make_baseline(config)

@@ -259,3 +259,35 @@ def test_unknown_projector():
   from mambakd_jax.distill import projectors
   with pytest.raises(ValueError, match="unknown projector"):
     projectors.make_projector("rnn", 8)
+
+
+def test_box_source_teacher_and_union_regions(setup_conv):
+  """KD regions from the teacher's detections: detections equal to the GT boxes give the GT
+  regions ("teacher" and "union" == "gt"); detections under the score threshold give none
+  ("teacher": nothing distilled; "union" == "gt")."""
+  import dataclasses
+  from mambakd_jax.distill.step import make_distill_step_on_outputs, teacher_forward
+  from mambakd_jax.models.heads.common import Detections
+  cfg, spec, teacher, student, proj, t_vars, state, batch, step = setup_conv
+  t_out = jax.jit(teacher_forward(teacher))(t_vars, batch)
+
+  def decode_as(score):
+    return lambda out: Detections(boxes=jnp.asarray(batch["gt_boxes"]), scores=jnp.full(batch["gt_mask"].shape, score),
+                                  labels=jnp.asarray(batch["gt_labels"]), mask=jnp.asarray(batch["gt_mask"]))
+
+  def metrics(source, decode=None):
+    sp = dataclasses.replace(spec, box_source=source, teacher_box_score=0.5)
+    return jax.jit(make_distill_step_on_outputs(student, proj, sp, teacher_decode=decode))(state, t_out, batch)[1]
+
+  gt = metrics("gt")
+  assert int(gt["kd_num_common"]) > 0
+  for source, score, expect in (("teacher", 0.9, gt), ("union", 0.9, gt), ("union", 0.1, gt)):
+    m = metrics(source, decode_as(score))
+    assert int(m["kd_num_common"]) == int(expect["kd_num_common"]), (source, score)
+    np.testing.assert_allclose(float(m["kd_feat"]), float(expect["kd_feat"]), rtol=1e-6, err_msg=source)
+  low = metrics("teacher", decode_as(0.1))
+  assert int(low["kd_num_common"]) == 0 and float(low["kd_feat"]) == 0.0
+  with pytest.raises(ValueError, match="needs teacher_decode"):
+    metrics("teacher")
+  with pytest.raises(ValueError, match="box_source must be one of"):
+    metrics("boxes", decode_as(1.0))

@@ -27,6 +27,7 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 import numpy as np
 
 from mambakd_jax import fileio
+from mambakd_jax.config import knob
 from mambakd_jax.data import augment as aug
 from mambakd_jax.data import buckets
 from mambakd_jax.data import custom as custom_fmt
@@ -40,17 +41,10 @@ _ORDER_SALT = 7919
 _EVAL_SALT = 104729
 
 
-def _cfg_get(cfg, key, default):
-  try:
-    return cfg[key] if key in cfg else default
-  except TypeError:
-    return getattr(cfg, key, default)
-
-
 def _synthetic_meta(s) -> Dict[str, Any]:
   return {"seed": int(s.seed), "scenes": int(s.scenes), "samples_per_scene": int(s.samples_per_scene),
           "sweeps": int(s.sweeps), "beams": int(s.beams), "azimuth_steps": int(s.azimuth_steps),
-          "range_m": float(s.range_m), "objects_per_scene": int(_cfg_get(s, "objects_per_scene", 24))}
+          "range_m": float(s.range_m), "objects_per_scene": int(knob(s, "objects_per_scene", 24))}
 
 
 LOCK_TIMEOUT_ENV = fileio.LOCK_TIMEOUT_ENV   # seconds to wait for another host's generation

@@ -35,8 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
+from mambakd_jax.config import knob
 from mambakd_jax.models.heads.targets import gaussian_radius
-from mambakd_jax.models.outputs import DetectorOutput, HeadOutput
+from mambakd_jax.models.outputs import DetectorOutput, HeadOutput, select_level
 from mambakd_jax.ops.boxes import rotated_iou_bev
 from mambakd_jax.ops.voxels import SparseVoxels
 
@@ -455,17 +456,6 @@ def _bev_of(out: DetectorOutput, which: str) -> Array:
   raise ValueError(f"unknown BEV feature {which!r}; use 'bev' or 'bev_in'")
 
 
-def _voxels_of(out: DetectorOutput, which: str) -> SparseVoxels:
-  if which == "final":
-    return out.voxels
-  if which.startswith("block"):
-    i = int(which[5:])
-    if not 0 <= i < len(out.block_voxels):
-      raise ValueError(f"feature {which!r}: detector has {len(out.block_voxels)} blocks")
-    return out.block_voxels[i]
-  raise ValueError(f"unknown voxel feature {which!r}; use 'final' or 'block<i>'")
-
-
 class FitNetKD(nn.Module):
   """FitNet (Romero et al., ICLR 2015) hint loss, in SparseKD's 3D form (`mode: raw`, no mask).
 
@@ -605,8 +595,8 @@ class PointDistillerKD(nn.Module):
 
   @nn.compact
   def __call__(self, student_out, teacher_out, batch):
-    tv = _teacher(_voxels_of(teacher_out, self.feature))
-    sv = _voxels_of(student_out, self.feature)
+    tv = _teacher(select_level(teacher_out, self.feature))
+    sv = select_level(student_out, self.feature)
     s_row, found = match_voxels(tv, sv)
     ft = tv.features
     fs = sv.features[s_row]
@@ -724,13 +714,6 @@ class Baseline(NamedTuple):
   det_loss_weight: float
 
 
-def _knob(cfg: Any, key: str, default: Any) -> Any:
-  try:
-    return cfg[key] if key in cfg else default
-  except TypeError:
-    return default
-
-
 def build_baseline_module(name: str, config: Any) -> nn.Module:
   """The module of method `name`, its knobs read from `config.distill.baseline` (defaults below)."""
   if name not in BASELINES:
@@ -740,23 +723,23 @@ def build_baseline_module(name: str, config: Any) -> nn.Module:
   head = config.model.head
   ov, mr = float(head.gaussian_overlap), int(head.min_radius)
   if name == "fitnet":
-    return FitNetKD(pc, float(_knob(b, "fitnet_weight", 1.0)), str(_knob(b, "bev_feature", "bev")))
+    return FitNetKD(pc, float(knob(b, "fitnet_weight", 1.0)), str(knob(b, "bev_feature", "bev")))
   if name == "mimic":
-    return MimicKD(pc, float(_knob(b, "mimic_weight", 0.1)), int(_knob(b, "mimic_grid", 7)),
-                   str(_knob(b, "bev_feature", "bev")))
+    return MimicKD(pc, float(knob(b, "mimic_weight", 0.1)), int(knob(b, "mimic_grid", 7)),
+                   str(knob(b, "bev_feature", "bev")))
   if name == "fg":
-    return FGKD(pc, float(_knob(b, "fg_weight", 0.01)), ov, mr, bool(_knob(b, "fg_soft", False)),
-                str(_knob(b, "bev_feature", "bev")))
+    return FGKD(pc, float(knob(b, "fg_weight", 0.01)), ov, mr, bool(knob(b, "fg_soft", False)),
+                str(knob(b, "bev_feature", "bev")))
   if name == "sparsekd":
-    return SparseKDLoss(pc, float(_knob(b, "sparsekd_hm_weight", 15.0)),
-                        float(_knob(b, "sparsekd_reg_weight", 0.2)), ov, mr,
-                        float(_knob(b, "match_radius", 2.0)))
+    return SparseKDLoss(pc, float(knob(b, "sparsekd_hm_weight", 15.0)),
+                        float(knob(b, "sparsekd_reg_weight", 0.2)), ov, mr,
+                        float(knob(b, "match_radius", 2.0)))
   if name == "pointdistiller":
-    return PointDistillerKD(float(_knob(b, "pd_weight", 1.0)), int(_knob(b, "pd_num_voxels", 256)),
-                            int(_knob(b, "pd_k", 16)), float(_knob(b, "pd_temperature", 0.01)),
-                            int(_knob(b, "pd_dim", 32)), str(_knob(b, "voxel_feature", "final")))
-  return ITKD(pc, float(_knob(b, "itkd_lambda", 0.5)), float(_knob(b, "match_radius", 2.0)),
-              str(_knob(b, "bev_feature", "bev")))
+    return PointDistillerKD(float(knob(b, "pd_weight", 1.0)), int(knob(b, "pd_num_voxels", 256)),
+                            int(knob(b, "pd_k", 16)), float(knob(b, "pd_temperature", 0.01)),
+                            int(knob(b, "pd_dim", 32)), str(knob(b, "voxel_feature", "final")))
+  return ITKD(pc, float(knob(b, "itkd_lambda", 0.5)), float(knob(b, "match_radius", 2.0)),
+              str(knob(b, "bev_feature", "bev")))
 
 
 def make_baseline(config: Any, name: Optional[str] = None) -> Baseline:
@@ -772,7 +755,7 @@ def make_baseline(config: Any, name: Optional[str] = None) -> Baseline:
            batch: Mapping[str, Array]) -> Tuple[Array, Metrics]:
     return module.apply(adapter_vars, student_out, teacher_out, batch)
 
-  det_w = 1.0 - float(_knob(config.distill.baseline, "itkd_lambda", 0.5)) if name == "itkd" else 1.0
+  det_w = 1.0 - float(knob(config.distill.baseline, "itkd_lambda", 0.5)) if name == "itkd" else 1.0
   return Baseline(name, module, init, loss, det_w)
 
 
@@ -822,17 +805,17 @@ def sparsekd_options(config: Any) -> SparseKDOptions:
   b = config.distill.baseline
   num_classes = len(config.data.class_names)
   thr = None
-  if bool(_knob(b, "sparsekd_label_kd", True)):
-    raw = _knob(b, "sparsekd_score_thresh", 0.6)
+  if bool(knob(b, "sparsekd_label_kd", True)):
+    raw = knob(b, "sparsekd_score_thresh", 0.6)
     vals = [float(raw)] if np.ndim(raw) == 0 else [float(v) for v in raw]
     if len(vals) == 1:
       vals = vals * num_classes
     if len(vals) != num_classes:
       raise ValueError(f"sparsekd_score_thresh has {len(vals)} values for {num_classes} classes")
     thr = tuple(vals)
-  iou = _knob(b, "sparsekd_label_gt_iou", 0.1)
+  iou = knob(b, "sparsekd_label_gt_iou", 0.1)
   iou = None if iou is None or not 0.0 <= float(iou) < 1.0 else float(iou)
-  return SparseKDOptions(bool(_knob(b, "sparsekd_tgi", True)), thr, iou)
+  return SparseKDOptions(bool(knob(b, "sparsekd_tgi", True)), thr, iou)
 
 
 def make_baseline_distill_step(student_fns: Any, teacher_fns: Any, kd: Baseline,

@@ -12,10 +12,10 @@ import dataclasses
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 import jax
+import jax.numpy as jnp
 
 from mambakd_jax.distill import losses as kdl
-from mambakd_jax.models.outputs import DetectorOutput
-from mambakd_jax.ops.voxels import SparseVoxels
+from mambakd_jax.models.outputs import DetectorOutput, select_level
 from mambakd_jax.train.state import TrainState, global_norm
 
 
@@ -32,6 +32,8 @@ class DistillSpec:
   feature_source: str = "final"
   feature_reduce: str = "sum"
   head_weights: Tuple[Tuple[str, float], ...] = (("cls", 1.0), ("reg", 1.0), ("hm", 1.0))
+  box_source: str = "gt"
+  teacher_box_score: float = 0.3
   head_type: str = "transfusion"
   head_stride: float = 2.0
   min_iou: float = 0.0
@@ -42,6 +44,7 @@ class DistillSpec:
     return cls(alpha=float(k.alpha), beta=float(k.beta), box_aware=bool(k.box_aware),
                feature_source=str(k.feature_source), feature_reduce=str(k.get("feature_reduce", "sum")),
                head_weights=tuple(sorted((str(a), float(b)) for a, b in dict(k.head_weights).items())),
+               box_source=str(k.get("box_source", "gt")), teacher_box_score=float(k.get("teacher_box_score", 0.3)),
                voxel_size=tuple(float(v) for v in config.data.voxel_size),
                point_cloud_range=tuple(float(v) for v in config.data.point_cloud_range),
                head_type=str(config.model.head.type), head_stride=float(config.model.head.feature_map_stride))
@@ -52,31 +55,40 @@ class DistillSpec:
     return tuple(int(round((r[3 + a] - r[a]) / v[a])) for a in (2, 1, 0))
 
 
-def select_level(out: DetectorOutput, source: str) -> SparseVoxels:
-  """The distilled voxel set: "final" = out.voxels, "block<i>" = out.block_voxels[i]."""
-  if source == "final":
-    return out.voxels
-  if source.startswith("block"):
-    try:
-      i = int(source[5:])
-    except ValueError:
-      i = -1
-    if 0 <= i < len(out.block_voxels):
-      return out.block_voxels[i]
-    raise ValueError(f"feature_source {source!r}: the backbone exposes blocks 0..{len(out.block_voxels) - 1}")
-  raise ValueError(f"feature_source must be 'final' or 'block<i>', got {source!r}")
+BOX_SOURCES = ("gt", "teacher", "union")
+
+
+def kd_regions(spec: DistillSpec, batch: Mapping[str, jax.Array], teacher_dets=None) -> Tuple[jax.Array, jax.Array]:
+  """(boxes (B, M', 9), mask (B, M')) that define the box-aware KD regions, by `spec.box_source`:
+  "gt" the labelled boxes (the paper); "teacher" the frozen teacher's detections scoring at least
+  `spec.teacher_box_score` (so frames without labels can be distilled; the paper names its reliance
+  on GT boxes as a limitation); "union" both (M' = M + K)."""
+  if spec.box_source not in BOX_SOURCES:
+    raise ValueError(f"distill.box_source must be one of {BOX_SOURCES}, got {spec.box_source!r}")
+  gt_boxes, gt_mask = batch["gt_boxes"], batch["gt_mask"]
+  if spec.box_source == "gt":
+    return gt_boxes, gt_mask
+  if teacher_dets is None:
+    raise ValueError(f"distill.box_source={spec.box_source!r} needs the teacher's detections (teacher_decode)")
+  t_boxes = jax.lax.stop_gradient(teacher_dets.boxes).astype(gt_boxes.dtype)
+  t_mask = teacher_dets.mask & (jax.lax.stop_gradient(teacher_dets.scores) >= spec.teacher_box_score)
+  if spec.box_source == "teacher":
+    return t_boxes, t_mask
+  return jnp.concatenate([gt_boxes, t_boxes], axis=1), jnp.concatenate([gt_mask, t_mask], axis=1)
 
 
 def kd_losses(spec: DistillSpec, projector, projector_params, teacher_out: DetectorOutput,
               student_out: DetectorOutput, batch: Mapping[str, jax.Array], train: bool = True,
-              rng: Optional[jax.Array] = None) -> Dict[str, jax.Array]:
-  """All KD terms: kd_feat (L_KD^Mamba), kd_hm / kd_cls / kd_reg, kd_head (weighted sum), counts."""
+              rng: Optional[jax.Array] = None, teacher_dets=None) -> Dict[str, jax.Array]:
+  """All KD terms: kd_feat (L_KD^Mamba), kd_hm / kd_cls / kd_reg, kd_head (weighted sum), counts.
+  `teacher_dets`: the teacher's decoded Detections, needed when spec.box_source is not "gt"."""
   t_vox = select_level(teacher_out, spec.feature_source)
   s_vox = select_level(student_out, spec.feature_source)
   rngs = {"dropout": rng} if (train and rng is not None) else {}
   proj = projector.apply({"params": projector_params}, s_vox, train, rngs=rngs)
   vsize = kdl.level_voxel_size(spec.voxel_size, spec.base_shape(), t_vox.spatial_shape)
-  feat, n_common = kdl.box_aware_feature_kd(t_vox, proj, batch["gt_boxes"], batch["gt_mask"], vsize,
+  r_boxes, r_mask = kd_regions(spec, batch, teacher_dets)
+  feat, n_common = kdl.box_aware_feature_kd(t_vox, proj, r_boxes, r_mask, vsize,
                                             spec.point_cloud_range, spec.box_aware, spec.feature_reduce)
   th, sh = teacher_out.head, student_out.head
   hm = kdl.heatmap_kd(th.heatmap, sh.heatmap)
@@ -117,20 +129,27 @@ def teacher_forward(teacher_fns) -> Callable:
 
 
 def make_distill_step_on_outputs(student_fns, projector, spec: DistillSpec,
-                                 lr_fn: Optional[Callable] = None) -> Callable:
+                                 lr_fn: Optional[Callable] = None,
+                                 teacher_decode: Optional[Callable] = None) -> Callable:
   """step(student_state, teacher_out, batch) -> (student_state, metrics), with `teacher_out` from
-  `teacher_forward` on the same batch; jit it."""
+  `teacher_forward` on the same batch; jit it. `teacher_decode` (the teacher's `ModelFns.decode`)
+  is needed when spec.box_source is "teacher" or "union"."""
+  if spec.box_source not in BOX_SOURCES:
+    raise ValueError(f"distill.box_source must be one of {BOX_SOURCES}, got {spec.box_source!r}")
+  if spec.box_source != "gt" and teacher_decode is None:
+    raise ValueError(f"distill.box_source={spec.box_source!r} needs teacher_decode")
 
   def step(state: TrainState, t_out: DetectorOutput, batch: Dict[str, jax.Array]):
     rng, step_rng = jax.random.split(state.rng)
     t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
+    t_dets = teacher_decode(t_out) if spec.box_source != "gt" else None
     p_rng = jax.random.fold_in(step_rng, 101)
 
     def loss_of(params):
       s_out, bs = student_fns.apply({"params": params["detector"], "batch_stats": state.batch_stats}, batch,
                                     True, step_rng)
       l_gt, gt_metrics = student_fns.loss(s_out, batch)
-      kd = kd_losses(spec, projector, params["projector"], t_out, s_out, batch, True, p_rng)
+      kd = kd_losses(spec, projector, params["projector"], t_out, s_out, batch, True, p_rng, t_dets)
       total = l_gt + spec.alpha * kd["kd_feat"] + spec.beta * kd["kd_head"]
       return total, (gt_metrics, kd, l_gt, bs)
 
@@ -154,7 +173,8 @@ def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
   forward and the student step in one function (one executable when jitted). The training
   pipeline jits the two halves separately (`teacher_forward`, `make_distill_step_on_outputs`)."""
   fwd = teacher_forward(teacher_fns)
-  on_outputs = make_distill_step_on_outputs(student_fns, projector, spec, lr_fn)
+  on_outputs = make_distill_step_on_outputs(student_fns, projector, spec, lr_fn,
+                                            teacher_fns.decode if spec.box_source != "gt" else None)
 
   def distill_step(state: TrainState, teacher_variables, batch: Dict[str, jax.Array]):
     return on_outputs(state, fwd(teacher_variables, batch), batch)

@@ -54,3 +54,18 @@ class DetectorOutput:
   bev: jax.Array
   bev_in: Optional[jax.Array] = None
   stats: Optional[Dict[str, jax.Array]] = None  # diagnostics, e.g. "dropped_voxels" () int32
+
+
+def select_level(out: DetectorOutput, source: str) -> SparseVoxels:
+  """The distilled voxel set: "final" = out.voxels, "block<i>" = out.block_voxels[i]."""
+  if source == "final":
+    return out.voxels
+  if source.startswith("block"):
+    try:
+      i = int(source[5:])
+    except ValueError:
+      i = -1
+    if 0 <= i < len(out.block_voxels):
+      return out.block_voxels[i]
+    raise ValueError(f"feature_source {source!r}: the backbone exposes blocks 0..{len(out.block_voxels) - 1}")
+  raise ValueError(f"feature_source must be 'final' or 'block<i>', got {source!r}")
