@@ -14,8 +14,8 @@ compiled (lazily, as in training) and the step time is the mean over the batches
   baseline:   one static capacity (config.data.capacity_buckets = []), one MambaBlock per
               direction (backbone3d.stack_directions = False) and the pure-JAX "fused" scan:
               the code before capacity buckets.
-  fused_scan: the configs as they are, but the pure-JAX "fused" scan instead of the native
-              CPU kernel "auto" picks (ops/scan_cpu.py).
+  native_scan: the configs as they are, with the opt-in native CPU scan kernel
+              (ops/scan_cpu.py) instead of the pure-JAX "fused" scan "auto" picks.
   current:    the configs as they are.
 
 Roofline: FLOPs and bytes accessed of each compiled step from XLA's cost analysis, the achieved
@@ -39,7 +39,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "fused_scan", "current")
+VARIANTS = ("baseline", "native_scan", "current")
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -47,8 +47,8 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.data.capacity_buckets = []
     cfg.model.backbone3d.stack_directions = False
     cfg.model.backbone3d.scan_method = "fused"
-  elif variant == "fused_scan":
-    cfg.model.backbone3d.scan_method = "fused"
+  elif variant == "native_scan":
+    cfg.model.backbone3d.scan_method = "native"
   elif variant != "current":
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
@@ -260,7 +260,7 @@ def main() -> None:
             f"objects {[v['objects'] for v in r['rungs'].values()]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "fused_scan"):
+    for base in ("baseline", "native_scan"):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "

@@ -226,8 +226,7 @@ def test_bfloat16_inputs_return_bfloat16():
 
 
 def test_auto_method_by_backend():
-  from mambakd_jax.ops import scan_cpu
-  assert scan_lib.default_method("cpu") == ("native" if scan_cpu.available() else "fused")
+  assert scan_lib.default_method("cpu") == "fused"
   assert scan_lib.default_method("gpu") == "associative"
   assert scan_lib.default_method("tpu") == "associative"
   rng = np.random.default_rng(4)

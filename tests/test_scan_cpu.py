@@ -1,6 +1,6 @@
 """The native XLA:CPU selective-scan kernel (`ops/scan_cpu.py`) against the naive numpy loop and the
 sequential reference: many chunks with a ragged last one, masks, reverse, per-row A, the
-multi-threaded row split, and the fall-back when it is switched off."""
+multi-threaded row split, and the switch that turns it off."""
 
 import os
 import shutil
@@ -57,12 +57,11 @@ def test_native_matches_naive_and_sequential_grads(reverse, rows, length, d_inne
     np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=k)
 
 
-def test_switched_off_falls_back_to_fused():
-  code = ("from mambakd_jax.ops import scan, scan_cpu; "
-          "print(scan.default_method('cpu'), scan_cpu.available(), scan_cpu.unavailable_reason())")
+def test_switched_off_is_unavailable_with_its_reason():
+  code = "from mambakd_jax.ops import scan_cpu; print(scan_cpu.available(), scan_cpu.unavailable_reason())"
   out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, MAMBAKD_NO_NATIVE="1"),
                        capture_output=True, text=True, check=True).stdout.split()
-  assert out[:2] == ["fused", "False"] and "MAMBAKD_NO_NATIVE" in " ".join(out)
+  assert out[0] == "False" and "MAMBAKD_NO_NATIVE" in " ".join(out)
 
 
 def test_unavailable_native_gives_one_clear_error(monkeypatch):

@@ -5,13 +5,13 @@ entering every chunk of 64 steps) and its adjoint (the same math as `scan._fused
 chunk's states and decays recomputed from its saved state). They keep one (d_inner, d_state)
 state per row in cache for the whole sequence and split rows over threads, so a step costs a few
 vector instructions instead of a dozen XLA kernels. `selective_scan(..., method="native")` uses
-them for float32; "auto" picks them on CPU when they build.
+them for float32 (opt-in: "auto" stays on "fused" until a whole train step is measured faster).
 
 The library is compiled once per source / compiler / CPU with the system C++ compiler
 (`$CXX`, else `c++`; jaxlib ships the FFI headers) into ~/.cache/mambakd_jax/native (or
 $MAMBAKD_NATIVE_DIR), atomically, and registered with XLA as custom-call targets. Where that
-fails (no compiler), `available()` is False with the reason in `unavailable_reason()`, and "auto"
-stays on the pure-JAX "fused" method.
+fails (no compiler), `available()` is False with the reason in `unavailable_reason()`, and
+method "native" raises one clear error.
 """
 
 from __future__ import annotations
