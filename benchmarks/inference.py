@@ -113,9 +113,8 @@ def main() -> None:
     if ("teacher", v) in lat and ("student_h", v) in lat:
       print(f"student-h / teacher latency ({v}): {lat[('student_h', v)] / lat[('teacher', v)]:.2f}")
   if args.json:
-    with open(args.json + ".tmp", "w") as f:
-      json.dump(rows, f, indent=1)
-    os.replace(args.json + ".tmp", args.json)
+    from mambakd_jax.fileio import write_json
+    write_json(args.json, rows, indent=1)
 
 
 if __name__ == "__main__":

@@ -266,9 +266,8 @@ def main() -> None:
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "
               f"{b['compile_s_max']:.0f} -> {c['compile_s_max']:.0f} s")
   if args.json:
-    with open(args.json + ".tmp", "w") as f:
-      json.dump(rows, f, indent=1)
-    os.replace(args.json + ".tmp", args.json)
+    from mambakd_jax.fileio import write_json
+    write_json(args.json, rows, indent=1)
 
 
 if __name__ == "__main__":

@@ -289,15 +289,22 @@ def _fused_full_fwd(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse
   return out, (u, delta, A, B, C, D, z, delta_bias, keep, y_core, h_in)
 
 
-def _fused_full_bwd(softplus, reverse, chunk, res, g_out):
-  u, delta, A, B, C, D, z, delta_bias, keep, y_core, h_in = res
+def _full_bwd(core_bwd, softplus, u, delta, A, B, C, D, z, delta_bias, keep, y_core, g_out):
+  """Cotangents of (u, delta, A, B, C, D, z, delta_bias, keep) of a whole scan op: the epilogue and
+  dt preparation by jax.vjp around `core_bwd(dt, dy) -> (du, ddt, dA, dB, dC)`, the recurrence's adjoint."""
   _, epi_vjp = jax.vjp(lambda y, u_, d_, z_: _epilogue(y, u_, d_, z_, keep), y_core, u, D, z)
   dy, du_epi, d_d, d_z = epi_vjp(g_out)
   dt, prep_vjp = jax.vjp(lambda de, bi: _prep_dt(de, bi, keep, softplus), delta, delta_bias)
-  du, ddt, d_a, d_b, d_c = _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk)
+  du, ddt, d_a, d_b, d_c = core_bwd(dt, dy)
   d_delta, d_bias = prep_vjp(ddt)
   d_keep = None if keep is None else jnp.zeros_like(keep)
   return du + du_epi, d_delta, d_a, d_b, d_c, d_d, d_z, d_bias, d_keep
+
+
+def _fused_full_bwd(softplus, reverse, chunk, res, g_out):
+  u, delta, A, B, C, D, z, delta_bias, keep, y_core, h_in = res
+  core = lambda dt, dy: _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk)
+  return _full_bwd(core, softplus, u, delta, A, B, C, D, z, delta_bias, keep, y_core, g_out)
 
 
 _fused_full.defvjp(_fused_full_fwd, _fused_full_bwd)
@@ -327,14 +334,12 @@ def _native_full_fwd(u, delta, A, B, C, D, z, delta_bias, keep, softplus, revers
 def _native_full_bwd(softplus, reverse, chunk, res, g_out):
   from mambakd_jax.ops import scan_cpu
   u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts = res
-  _, epi_vjp = jax.vjp(lambda y, u_, d_, z_: _epilogue(y, u_, d_, z_, keep), y_core, u, D, z)
-  dy, du_epi, d_d, d_z = epi_vjp(g_out)
-  dt, prep_vjp = jax.vjp(lambda de, bi: _prep_dt(de, bi, keep, softplus), delta, delta_bias)
-  du, ddt, d_a, d_b, d_c = scan_cpu.core_bwd(u, dt, _rows_a(A, u.shape[0]), B, C, dy, starts, reverse)
-  d_a = jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)
-  d_delta, d_bias = prep_vjp(ddt)
-  d_keep = None if keep is None else jnp.zeros_like(keep)
-  return du + du_epi, d_delta, d_a, d_b, d_c, d_d, d_z, d_bias, d_keep
+
+  def core(dt, dy):
+    du, ddt, d_a, d_b, d_c = scan_cpu.core_bwd(u, dt, _rows_a(A, u.shape[0]), B, C, dy, starts, reverse)
+    return du, ddt, (jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)), d_b, d_c
+
+  return _full_bwd(core, softplus, u, delta, A, B, C, D, z, delta_bias, keep, y_core, g_out)
 
 
 _native_full.defvjp(_native_full_fwd, _native_full_bwd)
