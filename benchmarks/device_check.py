@@ -251,10 +251,11 @@ def section_steps(tiny):
   """Teacher / student train steps and the KD step at demo scale (tiny with --tiny)."""
   import tempfile
   import jax
-  from mambakd_jax.distill import projectors
-  from mambakd_jax.distill import step as kd_step
+  from mambakd_jax.distill import registry
+  from mambakd_jax.models.initialize import fast_init
   from mambakd_jax.pipeline import datasets, example_batch, load_config_file, teacher_config
   from mambakd_jax.train import loop
+  from mambakd_jax.train import step as train_step
   scale = "tiny" if tiny else "demo"
   s_cfg = load_config_file("student_h", scale)
   t_cfg = teacher_config(s_cfg)
@@ -267,21 +268,20 @@ def section_steps(tiny):
   for tag, cfg in (("teacher", t_cfg), ("student_h", s_cfg)):
     fns = loop.detector_fns(cfg)
     state = loop.create_state(cfg.train, fns.init(rng, batch), 100, rng)
-    step = jax.jit(loop.make_train_step(fns))
+    step = jax.jit(train_step.make_step(fns))
     first, best, runs = _time(lambda s, b: step(s, b)[1]["loss"], (state, batch), repeats=3, budget_s=20.0)
     out[tag + "_train_step"] = {"ms": round(best * 1e3, 2), "first_s": round(first, 1), "runs": runs}
     states[tag] = (fns, state)
     print(tag, out[tag + "_train_step"], flush=True)
   (t_fns, t_state), (s_fns, s_state) = states["teacher"], states["student_h"]
   t_vars = {"params": t_state.params, "batch_stats": t_state.batch_stats}
-  spec = kd_step.DistillSpec.from_config(s_cfg)
   t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], t_vars, batch)
-  width = kd_step.select_level(t_shape, spec.feature_source).num_channels
-  proj = projectors.make_projector(str(s_cfg.distill.projector), width, s_cfg.model, spec.feature_source)
+  method = registry.build_kd_method(s_cfg, t_cfg, t_fns, t_shape)
   s_vars = {"params": s_state.params, "batch_stats": s_state.batch_stats}
-  p_params = kd_step.init_projector(proj, s_fns.apply, s_vars, batch, rng, spec.feature_source)
-  kd_state = loop.create_state(s_cfg.train, s_vars, 100, rng, {"projector": p_params})
-  kd = jax.jit(kd_step.make_distill_step(s_fns, t_fns, proj, spec))
+  kd_params = fast_init(lambda sv, tv, b, r: train_step.init_kd_params(method, s_fns, sv, t_fns, tv, b, r))(
+      s_vars, t_vars, batch, rng)
+  kd_state = loop.create_state(s_cfg.train, s_vars, 100, rng, {method.param_key: kd_params})
+  kd = jax.jit(train_step.make_step(s_fns, kd=method, teacher_fns=t_fns))
   first, best, runs = _time(lambda s, t, b: kd(s, t, b)[1]["loss"], (kd_state, t_vars, batch), repeats=3,
                             budget_s=20.0)
   out["kd_step"] = {"ms": round(best * 1e3, 2), "first_s": round(first, 1), "runs": runs,

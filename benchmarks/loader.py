@@ -1,4 +1,6 @@
-"""Loader throughput (samples/s) at demo size with 0 / 1 / 2 worker threads, vs the training step.
+"""Loader throughput (samples/s) at demo size, vs the training step: training batches in the
+training order (train/loop.StepSampler over Dataset.get_batch) on the main thread and on 2 sample
+threads (config.data.num_workers), and the in-order evaluation pass (Dataset.eval_iterator).
 
     python benchmarks/loader.py [--workdir /tmp/mambakd_bench] [--batches 12] [--with-model]
 
@@ -29,15 +31,36 @@ def _machine() -> str:
   return f"{platform.node()} | {platform.processor() or platform.machine()} | {os.cpu_count()} cpus | {kind}"
 
 
-def time_loader(ds, batch_size: int, workers: int, batches: int) -> float:
-  it = ds.iterator(batch_size, num_workers=workers, prefetch=2)
-  next(it)  # warm-up (thread start, first file reads)
+def time_sampler(config, workdir: str, workers: int, batches: int) -> float:
+  """StepSampler batches 1..batches (batch 0 warms up) with `workers` sample threads."""
+  from mambakd_jax.data.pipeline import make_dataset  # pylint: disable=g-import-not-at-top
+  from mambakd_jax.train.loop import StepSampler  # pylint: disable=g-import-not-at-top
+  c = config.copy_and_resolve_references()
+  c.data.num_workers = workers
+  sampler = StepSampler(make_dataset(c, "train", True, workdir=workdir, progress=False),
+                        int(c.train.batch_size), seed=int(c.train.seed))
+  sampler.batch(0)  # warm-up (thread start, first file reads)
+  t = time.perf_counter()
+  for s in range(1, batches + 1):
+    sampler.batch(s)
+  dt = time.perf_counter() - t
+  sampler.close()
+  return batches * sampler.batch_size / dt
+
+
+def time_eval(ds, batch_size: int, workers: int, batches: int) -> float:
+  """eval_iterator batches 1..batches (batch 0 warms up) with `workers` sample threads."""
+  it = ds.eval_iterator(batch_size, num_workers=workers)
+  next(it)
+  n = 0
   t = time.perf_counter()
   for _ in range(batches):
-    next(it)
+    if next(it, None) is None:
+      break
+    n += 1
   dt = time.perf_counter() - t
   it.close()
-  return batches * batch_size / dt
+  return n * batch_size / max(dt, 1e-9)
 
 
 def time_train_step(config, ds, batch_size: int, steps: int):
@@ -85,29 +108,12 @@ def main() -> None:
   print(f"machine: {_machine()}")
   print(f"demo train split: {len(ds)} samples, batch {bs}, P={ds.P} V={ds.V} M={ds.M}, "
         f"prep/cache load {prep:.1f} s")
-  rows = []
-  for w in (0, 1, 2):
-    name = f"loader, {w} worker thread{'s' if w != 1 else ''}" if w else "loader, main thread"
-    rows.append((name, time_loader(ds, bs, w, a.batches)))
-  # get_batch (used by train/loop.StepSampler) with its per-sample thread pool
-  t = time.perf_counter()
-  for s in range(a.batches):
-    ds.get_batch([(2 * s) % len(ds), (2 * s + 1) % len(ds)], 1)
-  rows.append((f"get_batch, {int(cfg.data.num_workers)} sample threads",
-               a.batches * bs / (time.perf_counter() - t)))
-  try:
-    import grain  # pylint: disable=g-import-not-at-top
-    g = ds.as_grain(bs, 0).to_iter_dataset().mp_prefetch(grain.MultiprocessingOptions(num_workers=2))
-    git = iter(g)
-    next(git)  # spawns the 2 worker processes
-    n = min(a.batches, ds.steps_per_epoch(bs) - 1)
-    t = time.perf_counter()
-    for _ in range(n):
-      next(git)
-    rows.append(("grain MapDataset + mp_prefetch, 2 processes", n * bs / (time.perf_counter() - t)))
-    del git
-  except Exception as e:  # pylint: disable=broad-except
-    print(f"grain mp_prefetch: skipped ({type(e).__name__}: {str(e)[:200]})")
+  rows = [("StepSampler.batch, main thread", time_sampler(cfg, a.workdir, 0, a.batches)),
+          ("StepSampler.batch, 2 sample threads", time_sampler(cfg, a.workdir, 2, a.batches))]
+  val = make_dataset(cfg, "val", False, workdir=a.workdir, progress=False)
+  for w in (0, 2):
+    rows.append((f"eval_iterator, {'main thread' if w == 0 else f'{w} sample threads'}",
+                 time_eval(val, bs, w, a.batches)))
   base = rows[0][1]
 
   def show(rs):
@@ -120,7 +126,7 @@ def main() -> None:
     try:
       sps, comp, loss = time_train_step(cfg, ds, bs, a.steps)
       print(f"train step fwd+bwd (compile {comp:.0f} s, loss {loss:.3f}): {sps:.2f} samples/s; "
-            f"loader (2 workers) / train step = {rows[2][1] / sps:.2f}", flush=True)
+            f"StepSampler (2 sample threads) / train step = {rows[1][1] / sps:.2f}", flush=True)
     except Exception as e:  # pylint: disable=broad-except
       print(f"train step: skipped ({type(e).__name__}: {str(e)[:200]})")
 

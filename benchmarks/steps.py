@@ -6,7 +6,7 @@
 
 Each (variant, step) runs in a fresh subprocess with the persistent compilation cache off, so compile
 time and peak RSS (ru_maxrss of that process) are its own. A step is the function the training loop
-jits (`train.loop.make_train_step` / `distill.step.make_distill_step`, optimizer included) on the
+jits (`train.step.make_step`, alone or with the KD method, optimizer included) on the
 first `--batches` batches of the training sampler; every capacity rung those batches use is
 compiled (lazily, as in training) and the step time is the mean over the batches of the best of
 `--repeats` runs. Variants:
@@ -113,6 +113,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
   import jax
   import jax.numpy as jnp
   import numpy as np
+  from mambakd_jax.models.initialize import fast_init
   from mambakd_jax.train import loop
   from mambakd_jax.pipeline import datasets, load_config_file, example_batch
 
@@ -131,27 +132,26 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
   variables = fns.init(rng, ex)
   if step in ("teacher", "student"):
     state = loop.create_state(cfg.train, variables, total, rng)
-    fn = jax.jit(loop.make_train_step(fns, loop.lr_schedule(cfg.train, total)), donate_argnums=())
+    from mambakd_jax.train import step as train_step
+    fn = jax.jit(train_step.make_step(fns, loop.lr_schedule(cfg.train, total)), donate_argnums=())
     args_of = lambda b: (state, b)
   else:
-    from mambakd_jax.distill import projectors
-    from mambakd_jax.distill import step as kd_step
+    from mambakd_jax.distill import registry
+    from mambakd_jax.train import step as train_step
     t_fns = loop.detector_fns(t_cfg)
     t_vars = t_fns.init(jax.random.PRNGKey(1), ex)
-    spec = kd_step.DistillSpec.from_config(s_cfg)
     t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], t_vars, ex)
-    width = kd_step.select_level(t_shape, spec.feature_source).num_channels
-    proj = projectors.make_projector(str(s_cfg.distill.projector), width, s_cfg.model, spec.feature_source)
-    p_params = jax.jit(lambda v, b, r: kd_step.init_projector(proj, fns.apply, v, b, r, spec.feature_source))(
-        variables, ex, rng)
-    state = loop.create_state(s_cfg.train, variables, total, rng, {"projector": p_params})
+    kd = registry.build_kd_method(s_cfg, t_cfg, t_fns, t_shape)
+    kd_params = fast_init(lambda sv, tv, b, r: train_step.init_kd_params(kd, fns, sv, t_fns, tv, b, r))(
+        variables, t_vars, ex, rng)
+    state = loop.create_state(s_cfg.train, variables, total, rng, {kd.param_key: kd_params})
     lr_fn = loop.lr_schedule(s_cfg.train, total)
     if variant == "baseline":  # one executable: teacher forward + student step
-      fn = jax.jit(kd_step.make_distill_step(fns, t_fns, proj, spec, lr_fn))
+      fn = jax.jit(train_step.make_step(fns, lr_fn, kd, teacher_fns=t_fns))
       args_of = lambda b: (state, t_vars, b)
     else:  # as the pipeline: the teacher forward and the student's step, two executables
-      t_fwd = jax.jit(kd_step.teacher_forward(t_fns))
-      fn = _Composed(t_fwd, jax.jit(kd_step.make_distill_step_on_outputs(fns, proj, spec, lr_fn)))
+      t_fwd = jax.jit(train_step.teacher_forward(t_fns))
+      fn = _Composed(t_fwd, jax.jit(train_step.make_step(fns, lr_fn, kd)))
       args_of = lambda b: (state, t_vars, b)
 
   rungs = {}

@@ -104,9 +104,7 @@ print("params: teacher", count_params(teacher_cfg), "| student", count_params(st
       code(r'''
 from IPython.display import Image, display
 from mambakd_jax.eval.plots import bev_plot
-from mambakd_jax.train import loop
-fns = loop.detector_fns(student_cfg)
-det = jax.device_get(jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))(s_vars, sample))
+det = jax.device_get(pipeline.forward_fn(student_cfg)(s_vars, sample))
 pm, gm = np.asarray(det.mask[0], bool), sample["gt_mask"][0]
 path = bev_plot(sample["points"][0][sample["point_mask"][0]], sample["gt_boxes"][0][gm], np.asarray(det.boxes[0])[pm],
                 os.path.join(WORKDIR, "bev_student.png"), pred_scores=np.asarray(det.scores[0])[pm], score_thresh=0.1,

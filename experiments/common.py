@@ -121,10 +121,9 @@ def datasets(config, data_dir: str):
 def evaluate_workdir(config, workdir: str, data_dir: str, max_samples: Optional[int] = None) -> Dict[str, Any]:
   """nuScenes metrics (mAP, NDS, TP errors, per-class AP) of `<workdir>`'s latest checkpoint."""
   from mambakd_jax import pipeline
-  from mambakd_jax.train import loop
   step, variables = pipeline.restore_variables(workdir)
   _, val_ds = datasets(config, data_dir)
-  m = pipeline.evaluate(config, loop.detector_fns(config), variables, val_ds, max_samples)
+  m = pipeline.evaluate(config, variables, val_ds, max_samples)
   tp = m.get("tp_errors", {})
   for short, key in (("mATE", "trans_err"), ("mASE", "scale_err"), ("mAOE", "orient_err"),
                      ("mAVE", "vel_err"), ("mAAE", "attr_err")):
@@ -171,10 +170,8 @@ def predict(config, workdir: str, batch) -> Dict[str, Any]:
   import jax
   import numpy as np
   from mambakd_jax import pipeline
-  from mambakd_jax.train import loop
-  fns = loop.detector_fns(config)
   _, variables = pipeline.restore_variables(workdir)
-  det = jax.device_get(jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))(variables, batch))
+  det = jax.device_get(pipeline.forward_fn(config)(variables, batch))
   m = np.asarray(det.mask[0], bool)
   return {"boxes": np.asarray(det.boxes[0])[m], "scores": np.asarray(det.scores[0])[m],
           "labels": np.asarray(det.labels[0])[m]}

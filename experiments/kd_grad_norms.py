@@ -7,7 +7,7 @@ L = L_gt + alpha * L_KD^Mamba + beta * L_KD^head (paper §III-D, eq. of the tota
 and each feature-KD reduction (`config.distill.feature_reduce`: "sum" over channels, the printed
 equation, or "mean" over channels as a PyTorch mse_loss), prints the L2 norm of the gradient of each
 weighted term with respect to the student's `backbone3d` parameters, then takes the ordinary KD step
-(the update of `distill.step.make_distill_step`). Every reduction starts from the same student init and sees
+(the update of `train.step.make_step` with the paper's KD method). Every reduction starts from the same student init and sees
 the same batches. Without --teacher-dir the teacher is randomly initialised: the norms then only show
 the scale of the terms, not a trained teacher's signal (the output says so). Writes
 `<workdir>/kd_grad_norms.json` / `.md`.
@@ -38,9 +38,10 @@ def run_reduce(s_cfg, t_cfg, teacher_variables, train_ds, steps: int, reduce: st
   import jax
   import jax.numpy as jnp
   from mambakd_jax import pipeline
-  from mambakd_jax.distill import projectors
   from mambakd_jax.distill import step as kd_step
+  from mambakd_jax.models.initialize import fast_init
   from mambakd_jax.train import loop
+  from mambakd_jax.train import step as train_step
 
   cfg = s_cfg.copy_and_resolve_references()
   cfg.distill.feature_reduce = reduce
@@ -51,26 +52,25 @@ def run_reduce(s_cfg, t_cfg, teacher_variables, train_ds, steps: int, reduce: st
   ex = pipeline.example_batch(train_ds)
   p_rng, k_rng, s_rng = jax.random.split(jax.random.PRNGKey(int(cfg.train.seed) + 1), 3)
   t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
-  width = kd_step.select_level(t_shape, spec.feature_source).num_channels
-  proj = projectors.make_projector(str(cfg.distill.projector), width, cfg.model, spec.feature_source)
+  method = kd_step.build(cfg, t_fns, t_shape)
   s_vars = s_fns.init(p_rng, ex)
-  p_params = kd_step.init_projector(proj, s_fns.apply, s_vars, ex, k_rng, spec.feature_source)
-  state = loop.create_state(cfg.train, s_vars, total, s_rng, {"projector": p_params})
-
-  teacher_fwd = kd_step.teacher_forward(t_fns)
+  p_params = fast_init(lambda sv, tv, b, r: train_step.init_kd_params(method, s_fns, sv, t_fns, tv, b, r))(
+      s_vars, teacher_variables, ex, k_rng)
+  state = loop.create_state(cfg.train, s_vars, total, s_rng, {method.param_key: p_params})
+  teacher_fwd = train_step.teacher_forward(t_fns)
 
   @jax.jit
   def weighted_grad(state, teacher_variables, batch, w):
     """Gradient of w . (L_gt, alpha L_feat, beta L_head): one compile serves every term and the step."""
-    rng, step_rng = jax.random.split(state.rng)   # the rng use of make_distill_step_on_outputs
+    rng, step_rng = jax.random.split(state.rng)   # the rng use of train.step.make_step
     t_out = teacher_fwd(teacher_variables, batch)
-    p_rng = jax.random.fold_in(step_rng, 101)
+    p_rng = jax.random.fold_in(step_rng, train_step.KD_RNG_FOLD)
 
     def loss_of(params):
       s_out, bs = s_fns.apply({"params": params["detector"], "batch_stats": state.batch_stats}, batch,
                               True, step_rng)
       l_gt, _ = s_fns.loss(s_out, batch)
-      kd = kd_step.kd_losses(spec, proj, params["projector"], t_out, s_out, batch, True, p_rng)
+      kd = method.loss(params["projector"], s_out, t_out, batch, p_rng)[1]
       vals = jnp.stack([l_gt, spec.alpha * kd["kd_feat"], spec.beta * kd["kd_head"]])
       return jnp.dot(w, vals), (vals, kd["kd_num_common"], bs)
 

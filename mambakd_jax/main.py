@@ -170,45 +170,14 @@ def _model_dir(workdir: str) -> Optional[str]:
   return None
 
 
-def _same_model(config, d: str) -> bool:
-  """True when the newest checkpoint of stage `d` records the model section of `config` (the run
-  signature in its metadata, see train/loop.py); False when unknown."""
-  from mambakd_jax.train import loop
-  from mambakd_jax.train.checkpoint import Checkpointer
-  ckdir = d if os.path.basename(os.path.normpath(d)) == "checkpoints" else os.path.join(d, "checkpoints")
-  try:
-    with Checkpointer(ckdir, async_save=False) as ck:
-      newest = ck.newest_meta()
-  except Exception:  # unreadable: the shape check decides
-    return False
-  old = (newest[1].get("run") or {}) if newest else {}
-  new = loop.run_signature(config, ("model",))
-  if old.get("sha256", {}).get("model") == new["sha256"]["model"]:
-    return True
-  shared = set(old.get("values", {})) & set(new["values"])
-  return bool(shared) and all(old["values"][k] == new["values"][k] for k in shared)
-
-
-def _restore_checked(config, d: str) -> Tuple[int, Dict[str, Any]]:
-  """restore_variables(d), first checking that the checkpoint holds the model of `config`."""
-  import jax
-  from mambakd_jax.bench.complexity import frame_batch
-  from mambakd_jax.train import loop
-  from mambakd_jax.train.checkpoint import restore_variables
-  expected = None
-  if not _same_model(config, d):   # another model section: compare the arrays' shapes first
-    fns = loop.detector_fns(config)
-    expected = jax.eval_shape(fns.init, jax.random.PRNGKey(0), frame_batch(config, None))
-  return restore_variables(d, expected=expected, expected_name=str(config.name))
-
-
 def _load_variables(config, workdir: str, allow_fresh: bool) -> Tuple[Dict[str, Any], Optional[str], int]:
   import jax
+  from mambakd_jax import pipeline
   from mambakd_jax.bench.complexity import frame_batch
   from mambakd_jax.train import loop
   d = _model_dir(workdir)
   if d is not None:
-    step, variables = _restore_checked(config, d)
+    step, variables = pipeline.restore_model(config, d)
     return variables, d, step
   if not allow_fresh:
     raise ValueError(f"no checkpoint under {workdir} (looked in ., student_kd/, train/, student/); "
@@ -258,7 +227,7 @@ def mode_train(config, workdir: str) -> Dict[str, Any]:
   train_ds, val_ds = pipeline.datasets(config, workdir)
   d = os.path.join(workdir, "train")
   variables, res = pipeline.train_detector(config, d, train_ds, val_ds, desc="train")
-  m = pipeline._cached_eval(config, pipeline.loop.detector_fns(config), variables, val_ds, d, "train")
+  m = pipeline.cached_eval(config, variables, val_ds, d, "train")
   return {"mode": "train", "config": config.name, "workdir": d, "steps_run": res.steps_run,
           "resumed_from": res.resumed_from, "final_loss": res.last_metrics.get("loss"), **m}
 
@@ -266,14 +235,10 @@ def mode_train(config, workdir: str) -> Dict[str, Any]:
 def mode_distill(config, workdir: str) -> Dict[str, Any]:
   from mambakd_jax import pipeline
   train_ds, val_ds = pipeline.datasets(config, workdir)
-  t_cfg = pipeline.teacher_config(config)
-  if str(config.teacher.ckpt):
-    _, t_vars = _restore_checked(t_cfg, str(config.teacher.ckpt))
-  else:
-    t_vars, _ = pipeline.train_detector(t_cfg, os.path.join(workdir, "teacher"), train_ds, val_ds, desc="teacher")
+  teacher = pipeline.teacher_stage(config, workdir, train_ds, val_ds)
   d = os.path.join(workdir, "student_kd")
-  variables, res = pipeline.distill_student(config, t_cfg, t_vars, d, train_ds, val_ds)
-  m = pipeline._cached_eval(config, pipeline.loop.detector_fns(config), variables, val_ds, d, "distill")
+  variables, res = pipeline.distill_student(config, teacher.config, teacher.variables, d, train_ds, val_ds)
+  m = pipeline.cached_eval(config, variables, val_ds, d, "distill")
   return {"mode": "distill", "config": config.name, "method": str(config.distill.method), "workdir": d,
           "steps_run": res.steps_run, "resumed_from": res.resumed_from,
           "final_loss": res.last_metrics.get("loss"), "kd_feat": res.last_metrics.get("kd_feat"), **m}
@@ -283,7 +248,7 @@ def mode_eval(config, workdir: str) -> Dict[str, Any]:
   from mambakd_jax import pipeline
   variables, d, step = _load_variables(config, workdir, allow_fresh=False)
   _, val_ds = pipeline.datasets(config, workdir)
-  m = pipeline.evaluate(config, pipeline.loop.detector_fns(config), variables, val_ds)
+  m = pipeline.evaluate(config, variables, val_ds)
   return {"mode": "eval", "config": config.name, "checkpoint_dir": d, "step": step, **m}
 
 
@@ -308,12 +273,11 @@ def mode_predict(config, workdir: str, points_path: Optional[str]) -> Dict[str, 
 def _predict(config, workdir: str, points_path: str, pts, out: str, tmp: str) -> Dict[str, Any]:
   import jax
   import numpy as np
+  from mambakd_jax import pipeline
   from mambakd_jax.bench.complexity import frame_batch
-  from mambakd_jax.train import loop
   variables, d, step = _load_variables(config, workdir, allow_fresh=True)
   batch = frame_batch(config, pts)
-  fns = loop.detector_fns(config)
-  det = jax.device_get(jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))(variables, batch))
+  det = jax.device_get(pipeline.forward_fn(config)(variables, batch))
   names = list(config.data.class_names)
   boxes = []
   for b, s, lab, m in zip(det.boxes[0], det.scores[0], det.labels[0], det.mask[0]):

@@ -25,7 +25,7 @@ import os
 import sys
 import time
 import warnings
-from typing import Any, Callable, Dict, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, Mapping, NamedTuple, Optional, Tuple
 
 import jax
 import ml_collections
@@ -34,6 +34,7 @@ import numpy as np
 from mambakd_jax import fileio
 from mambakd_jax.models.initialize import fast_init
 from mambakd_jax.train import loop, sharding
+from mambakd_jax.train import step as train_step
 from mambakd_jax.train.checkpoint import restore_variables
 
 REPO_CONFIGS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
@@ -135,13 +136,11 @@ def eval_config(config):
   return dataclasses.replace(base, class_range=tuple(min(float(c), half) for c in base.class_range))
 
 
-def evaluate(config, fns: loop.ModelFns, variables, val_ds, max_samples: Optional[int] = None
-             ) -> Dict[str, Any]:
+def evaluate(config, variables, val_ds, max_samples: Optional[int] = None) -> Dict[str, Any]:
   """Metrics of `variables` on `val_ds` (eval mode, batch 1): the nuScenes metrics (mAP, NDS, per-class
   AP) on nuScenes-format data, the Livox AP (`evaluate_custom`) on custom data."""
   from mambakd_jax.eval import export as ev_export
   from mambakd_jax.eval import nuscenes_metrics as nm
-  del fns   # the forward comes from `forward_fn(config)` (shared compile)
   if config.data.name == "custom":
     return evaluate_custom(config, variables, val_ds, max_samples)
   fwd = forward_fn(config)
@@ -238,7 +237,7 @@ def train_detector(config, workdir: str, train_ds, val_ds, desc: str = "train",
 
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
-  step = sharding.jit_data_parallel(loop.make_train_step(fns, loop.lr_schedule(config.train, total)), mesh)
+  step = sharding.jit_data_parallel(train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh)
   eval_fn = _eval_fn(config, fns, val_ds, workdir, desc)
   res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
                       step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, eval_fn=eval_fn, desc=desc)
@@ -259,7 +258,7 @@ def _eval_fn(config, fns, val_ds, workdir: str, tag: str) -> Optional[Callable]:
   result of the last one is cached for the final table."""
 
   def fn(state):
-    m = evaluate(config, fns, jax.device_get(variables_of(state)), val_ds, _eval_limit(config))
+    m = evaluate(config, jax.device_get(variables_of(state)), val_ds, _eval_limit(config))
     _write_eval(workdir, f"{tag}@{int(jax.device_get(state.step))}", m)
     return m
   return fn
@@ -267,71 +266,135 @@ def _eval_fn(config, fns, val_ds, workdir: str, tag: str) -> Optional[Callable]:
 
 def distill_student(config, t_config, teacher_variables, workdir: str, train_ds, val_ds
                     ) -> Tuple[Dict[str, Any], loop.LoopResult]:
-  """Distils the student of `config` from the teacher (config.distill.method) in `workdir`."""
-  from mambakd_jax.distill import projectors
-  from mambakd_jax.distill import step as kd_step
-  save_config(config, workdir)
-  method = str(config.distill.method)
+  """Distils the student of `config` from the teacher (`config.distill.method`, a name of
+  `distill.registry.KD_METHODS`; "none" trains the student alone) in `workdir`."""
+  from mambakd_jax.distill import registry
+  if str(config.distill.method) == registry.NO_KD:
+    return train_detector(config, workdir, train_ds, val_ds, desc="student")
   s_fns, t_fns = loop.detector_fns(config), loop.detector_fns(t_config)
+  ex = example_batch(train_ds)
+  t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
+  kd = registry.build_kd_method(config, t_config, t_fns, t_shape)
+  _log(f"KD method {kd.name}: detection-loss weight {kd.det_loss_weight:g}, teacher-dependent student init "
+       f"{'on' if kd.init_student else 'off'}, teacher labels in the student batch "
+       f"{'on' if kd.batch_transform else 'off'}")
+  save_config(config, workdir)
   sampler = _sampler(config, train_ds)
   total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
-  rng = jax.random.PRNGKey(int(config.train.seed) + 1)
-  p_rng, k_rng, s_rng = jax.random.split(rng, 3)
-  ex = example_batch(train_ds)
-  lr_fn = loop.lr_schedule(config.train, total)
-  if method == "none":
-    return train_detector(config, workdir, train_ds, val_ds, desc="student")
-  if method == "ours":
-    spec = kd_step.DistillSpec.from_config(config)
-    t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
-    width = kd_step.select_level(t_shape, spec.feature_source).num_channels
-    proj = projectors.make_projector(str(config.distill.projector), width, config.model, spec.feature_source)
+  p_rng, k_rng, s_rng = jax.random.split(jax.random.PRNGKey(int(config.train.seed) + 1), 3)
 
-    def make_state():
-      s_vars = s_fns.init(p_rng, ex)
-      p_params = fast_init(lambda v, b, r: kd_step.init_projector(proj, s_fns.apply, v, b, r,
-                                                                 spec.feature_source))(s_vars, ex, k_rng)
-      return loop.create_state(config.train, s_vars, total, s_rng, {"projector": p_params})
-    fn = None  # two executables: the frozen teacher's forward and the student's KD step
-    t_fwd = kd_step.teacher_forward(t_fns)
-    on_outputs = kd_step.make_distill_step_on_outputs(
-        s_fns, proj, spec, lr_fn, t_fns.decode if spec.box_source != "gt" else None)
-  else:
-    from mambakd_jax.distill import baselines
-    kd = baselines.make_baseline(config)
-    sk = baselines.sparsekd_options(config) if method == "sparsekd" else None
-    if sk is not None:
-      lkd = "off" if sk.label_kd_thresh is None else (
-          f"score > {sk.label_kd_thresh}, skip same-class GT BEV IoU > {sk.gt_iou_thresh}")
-      _log(f"sparsekd: teacher-guided init {'on' if sk.tgi else 'off'}; label KD {lkd}")
+  def make_state():
+    s_vars = s_fns.init(p_rng, ex)
+    if kd.init_student is not None:
+      s_vars = kd.init_student(s_vars, teacher_variables)
+    kd_params = fast_init(lambda sv, tv, b, r: train_step.init_kd_params(kd, s_fns, sv, t_fns, tv, b, r))(
+        s_vars, teacher_variables, ex, k_rng)
+    return loop.create_state(config.train, s_vars, total, s_rng, {kd.param_key: kd_params})
 
-    def make_state():
-      s_vars = s_fns.init(p_rng, ex)
-      if sk is not None and sk.tgi:
-        s_vars, _ = baselines.sparsekd_init(teacher_variables, s_vars, t_config.model, config.model)
-      adapter = fast_init(lambda sv, tv, b, r: baselines.init_baseline(kd, s_fns, sv, t_fns, tv, b, r))(
-          s_vars, teacher_variables, ex, k_rng)
-      return loop.create_state(config.train, s_vars, total, s_rng, {"kd": adapter})
-    fn = baselines.make_baseline_distill_step(
-        s_fns, t_fns, kd, lr_fn, label_kd_thresh=None if sk is None else sk.label_kd_thresh,
-        label_kd_gt_iou=None if sk is None else sk.gt_iou_thresh)
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
-  if fn is None:
-    t_fwd_jit = sharding.jit_data_parallel(t_fwd, mesh, num_replicated_args=1)
-    kd_jit = sharding.jit_data_parallel(on_outputs, mesh, num_replicated_args=2)
+  # Two executables: the frozen teacher's forward and the student's KD step.
+  t_fwd = sharding.jit_data_parallel(train_step.teacher_forward(t_fns), mesh, num_replicated_args=1)
+  kd_jit = sharding.jit_data_parallel(
+      train_step.make_step(s_fns, loop.lr_schedule(config.train, total), kd), mesh, num_replicated_args=2)
 
-    def step(state, teacher_variables, batch):
-      return kd_jit(state, t_fwd_jit(teacher_variables, batch), batch)
-  else:
-    step = sharding.jit_data_parallel(fn, mesh, num_replicated_args=2)
+  def step(state, teacher_variables, batch):
+    return kd_jit(state, t_fwd(teacher_variables, batch), batch)
+
   res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
                       step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, step_args=(teacher_variables,),
                       eval_fn=_eval_fn(config, s_fns, val_ds, workdir, "distill"), desc="distill")
   return variables_of(res.state), res
 
 
-def _cached_eval(config, fns, variables, val_ds, workdir: str, tag: str) -> Dict[str, Any]:
+def _same_model(config, d: str) -> bool:
+  """True when the newest checkpoint of stage `d` records the model section of `config` (the run
+  signature in its metadata, see train/loop.py); False when unknown."""
+  from mambakd_jax.train.checkpoint import Checkpointer
+  ckdir = d if os.path.basename(os.path.normpath(d)) == "checkpoints" else os.path.join(d, "checkpoints")
+  try:
+    with Checkpointer(ckdir, async_save=False) as ck:
+      newest = ck.newest_meta()
+  except Exception:  # unreadable: the shape check decides
+    return False
+  old = (newest[1].get("run") or {}) if newest else {}
+  new = loop.run_signature(config, ("model",))
+  if old.get("sha256", {}).get("model") == new["sha256"]["model"]:
+    return True
+  shared = set(old.get("values", {})) & set(new["values"])
+  return bool(shared) and all(old["values"][k] == new["values"][k] for k in shared)
+
+
+def restore_model(config, d: str) -> Tuple[int, Dict[str, Any]]:
+  """(step, variables) of the newest checkpoint of stage dir `d`, first checking that it holds the
+  model of `config` (the run signature in its metadata, else the arrays' shapes)."""
+  from mambakd_jax.bench.complexity import frame_batch
+  expected = None
+  if not _same_model(config, d):   # another model section: compare the arrays' shapes first
+    fns = loop.detector_fns(config)
+    expected = jax.eval_shape(fns.init, jax.random.PRNGKey(0), frame_batch(config, None))
+  return restore_variables(d, expected=expected, expected_name=str(config.name))
+
+
+class TeacherStage(NamedTuple):
+  config: ml_collections.ConfigDict     # the teacher's config (`teacher_config`)
+  variables: Dict[str, Any]
+  dir: str                              # <workdir>/teacher: its checkpoints or its evaluation cache
+  eval_tag: str
+  history: Optional[list]               # validation history when trained here, None when loaded
+
+
+BUILTIN = "builtin:"
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+# Config keys that do not change what a shipped teacher was trained on or how it computes.
+_SHIP_IGNORED = ("data.root", "data.num_workers", "data.capacity_buckets")
+
+
+def builtin_checkpoint(name: str) -> str:
+  """The directory of a checkpoint shipped with the package (`mambakd_jax/assets/<name>`)."""
+  d = os.path.join(ASSETS, name)
+  if not os.path.isdir(os.path.join(d, "checkpoints")):
+    raise ValueError(f"no shipped checkpoint {name!r} (looked in {d})")
+  return d
+
+
+def shipped_differences(t_cfg, ckpt_dir: str) -> list:
+  """The model / data config keys whose values differ between `t_cfg` and the config a shipped
+  checkpoint was trained with (`<ckpt_dir>/config.json`): [] when it is the same teacher on the
+  same data."""
+  with open(os.path.join(ckpt_dir, "config.json")) as f:
+    old = loop.run_signature(json.load(f), ("model", "data"))["values"]
+  new = loop.run_signature(t_cfg, ("model", "data"))["values"]
+  keys = sorted(set(old) | set(new))
+  return [k for k in keys if not k.startswith(_SHIP_IGNORED) and old.get(k) != new.get(k)]
+
+
+def teacher_stage(config, workdir: str, train_ds, val_ds) -> TeacherStage:
+  """The frozen teacher of `config`: loaded from `config.teacher.ckpt` (checked against the teacher
+  config) or trained (resumably) in <workdir>/teacher. `builtin:<name>` names a teacher shipped in
+  `mambakd_jax/assets/`; it is used only when its model and data config equal this run's (else the
+  teacher is trained, with a warning naming the differences)."""
+  t_cfg = teacher_config(config)
+  t_dir = os.path.join(workdir, "teacher")
+  ckpt = str(config.teacher.ckpt)
+  if ckpt.startswith(BUILTIN):
+    ckpt = builtin_checkpoint(ckpt[len(BUILTIN):])
+    diffs = shipped_differences(t_cfg, ckpt)
+    if diffs:
+      warnings.warn(f"the shipped teacher {config.teacher.ckpt} was trained with another config "
+                    f"({', '.join(diffs[:4])}{' ...' if len(diffs) > 4 else ''}): training the teacher instead")
+      ckpt = ""
+  if ckpt:
+    step, t_vars = restore_model(t_cfg, ckpt)
+    _log(f"teacher: loaded step {step} from {ckpt}")
+    os.makedirs(t_dir, exist_ok=True)
+    return TeacherStage(t_cfg, t_vars, t_dir, f"teacher-ckpt:{os.path.abspath(ckpt)}:{step}", None)
+  _log("stage: teacher")
+  t_vars, t_res = train_detector(t_cfg, t_dir, train_ds, val_ds, desc="teacher")
+  return TeacherStage(t_cfg, t_vars, t_dir, "teacher", t_res.history)
+
+
+def cached_eval(config, variables, val_ds, workdir: str, tag: str) -> Dict[str, Any]:
   """Evaluates once per checkpoint: results cached in <workdir>/eval.json keyed by the latest step
   (the loop's final validation writes the same key, so it is not repeated)."""
   ck = os.path.join(workdir, "checkpoints")
@@ -343,7 +406,7 @@ def _cached_eval(config, fns, variables, val_ds, workdir: str, tag: str) -> Dict
       cached = json.load(f)
     if cached.get("key") == key:
       return cached["metrics"]
-  m = evaluate(config, fns, variables, val_ds, _eval_limit(config))
+  m = evaluate(config, variables, val_ds, _eval_limit(config))
   _write_eval(workdir, key, m)
   return m
 
@@ -359,39 +422,28 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   _log(f"workdir {workdir}; devices {jax.devices()}")
   train_ds, val_ds = datasets(config, workdir)
   _log(f"data: {len(train_ds)} train / {len(val_ds)} val samples ({time.time() - t0:.0f}s)")
-  t_cfg = teacher_config(config)
   rows: Dict[str, Dict[str, Any]] = {}
   histories: Dict[str, Any] = {}   # model -> validation history [{"epoch", "mAP", ...}]
 
-  # Teacher.
-  t_dir = os.path.join(workdir, "teacher")
-  if str(config.teacher.ckpt):
-    step, t_vars = restore_variables(str(config.teacher.ckpt))
-    _log(f"teacher: loaded step {step} from {config.teacher.ckpt}")
-    t_eval_dir = t_dir
-    os.makedirs(t_eval_dir, exist_ok=True)
-  else:
-    _log("stage: teacher")
-    t_vars, t_res = train_detector(t_cfg, t_dir, train_ds, val_ds, desc="teacher")
-    histories[t_cfg.name] = t_res.history
-  t_fns = loop.detector_fns(t_cfg)
-  rows["teacher"] = {"name": t_cfg.name, **_cached_eval(t_cfg, t_fns, t_vars, val_ds, t_dir,
-                                                         "teacher-ckpt" if str(config.teacher.ckpt) else "teacher")}
+  teacher = teacher_stage(config, workdir, train_ds, val_ds)
+  t_cfg, t_vars = teacher.config, teacher.variables
+  if teacher.history is not None:
+    histories[t_cfg.name] = teacher.history
+  rows["teacher"] = {"name": t_cfg.name, **cached_eval(t_cfg, t_vars, val_ds, teacher.dir, teacher.eval_tag)}
 
-  s_fns = loop.detector_fns(config)
   s_vars = None
   if bool(config.run.student_without_kd):
     _log(f"stage: {config.name} without KD")
     s_dir = os.path.join(workdir, "student")
     s_vars, s_res = train_detector(config, s_dir, train_ds, val_ds, desc="student")
     histories[f"{config.name}"] = s_res.history
-    rows["student"] = {"name": f"{config.name}", **_cached_eval(config, s_fns, s_vars, val_ds, s_dir, "student")}
+    rows["student"] = {"name": f"{config.name}", **cached_eval(config, s_vars, val_ds, s_dir, "student")}
 
   _log(f"stage: {config.name} + KD ({config.distill.method})")
   k_dir = os.path.join(workdir, "student_kd")
   k_vars, k_res = distill_student(config, t_cfg, t_vars, k_dir, train_ds, val_ds)
   histories[f"{config.name}+KD"] = k_res.history
-  rows["student_kd"] = {"name": f"{config.name}+KD", **_cached_eval(config, s_fns, k_vars, val_ds, k_dir, "distill")}
+  rows["student_kd"] = {"name": f"{config.name}+KD", **cached_eval(config, k_vars, val_ds, k_dir, "distill")}
 
   _log("stage: batch-1 latency and parameters")
   lat_batch = next(iter(val_ds.eval_iterator(1)))[0]

@@ -104,7 +104,7 @@ def test_pipeline_on_custom(root, tmp_path):
   if "capacity_buckets" in c.data:
     c.data.capacity_buckets = []   # the full static shape
   ds = make_dataset(c, "train", True, workdir=str(tmp_path / "wd"), progress=False)
-  b = next(ds.iterator(2))
+  b = ds.get_batch([0, 1])
   check_batch(b)
   assert b["points"].shape == (2, 1000, 5)
   assert set(np.unique(b["gt_labels"])) <= {-1, 0, 1, 2}

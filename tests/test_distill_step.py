@@ -125,8 +125,9 @@ class StandInDataset:
 def _setup(projector_kind="conv1x1", box_aware=True, lr=0.01):
   from mambakd_jax.config import make_config
   from mambakd_jax.distill import projectors
-  from mambakd_jax.distill.step import DistillSpec, init_projector
+  from mambakd_jax.distill.step import DistillSpec, paper_method
   from mambakd_jax.train.loop import create_state
+  from mambakd_jax.train.step import init_kd_params
   cfg = make_config("tiny")
   cfg.train.lr = lr
   spec = DistillSpec(box_aware=box_aware, voxel_size=VOXEL, point_cloud_range=PCR, head_stride=1.0)
@@ -137,8 +138,8 @@ def _setup(projector_kind="conv1x1", box_aware=True, lr=0.01):
   proj = projectors.make_projector(projector_kind, 16, cfg.model)
   if projector_kind in ("mamba", "transformer"):
     proj = proj.clone(window_shape=(8, 8, 2), group_size=16)
-  p_params = jax.jit(lambda v, b, r: init_projector(proj, student.apply, v, b, r))(
-      s_vars, batch, jax.random.PRNGKey(3))
+  p_params = jax.jit(lambda v, tv, b, r: init_kd_params(paper_method(proj, spec), student, v, teacher, tv, b, r))(
+      s_vars, t_vars, batch, jax.random.PRNGKey(3))
   state = jax.jit(lambda v, p, r: create_state(cfg.train, v, 20, r, {"projector": p}))(
       s_vars, p_params, jax.random.PRNGKey(4))
   return cfg, spec, teacher, student, proj, t_vars, state, batch
@@ -146,10 +147,18 @@ def _setup(projector_kind="conv1x1", box_aware=True, lr=0.01):
 
 @pytest.fixture(scope="module")
 def setup_conv():
-  from mambakd_jax.distill.step import make_distill_step
   items = _setup("conv1x1", lr=0.02)
   cfg, spec, teacher, student, proj, t_vars, state, batch = items
-  return items + (jax.jit(make_distill_step(student, teacher, proj, spec)),)
+  return items + (jax.jit(distill_step(student, teacher, proj, spec)),)
+
+
+def distill_step(student, teacher, proj, spec, teacher_decode=None, one_function=True):
+  """The paper's KD step (train.step.make_step with distill.step.paper_method): step(state,
+  teacher_variables, batch), or step(state, teacher_out, batch) with one_function=False."""
+  from mambakd_jax.distill.step import paper_method
+  from mambakd_jax.train.step import make_step
+  kd = paper_method(proj, spec, teacher_decode)
+  return make_step(student, None, kd, teacher if one_function else None)
 
 
 def _changed(a, b):
@@ -180,9 +189,8 @@ def test_gradients_reach_student_and_projector_only(setup_conv):
 
 
 def test_mamba_projector_step():
-  from mambakd_jax.distill.step import make_distill_step
   cfg, spec, teacher, student, proj, t_vars, state, batch = _setup("mamba")
-  new, metrics = jax.jit(make_distill_step(student, teacher, proj, spec))(state, t_vars, batch)
+  new, metrics = jax.jit(distill_step(student, teacher, proj, spec))(state, t_vars, batch)
   assert np.isfinite(float(metrics["loss"])) and float(metrics["grad_norm_projector"]) > 0
   assert _changed(new.params["projector"], state.params["projector"])
 
@@ -190,11 +198,11 @@ def test_mamba_projector_step():
 def test_two_executables_equal_one(setup_conv):
   """The pipeline jits the teacher forward and the student's KD step separately: the same update
   as the one-function step."""
-  from mambakd_jax.distill.step import make_distill_step_on_outputs, teacher_forward
+  from mambakd_jax.train.step import teacher_forward
   cfg, spec, teacher, student, proj, t_vars, state, batch, step = setup_conv
   one_state, one_m = step(state, t_vars, batch)
   t_out = jax.jit(teacher_forward(teacher))(t_vars, batch)
-  two_state, two_m = jax.jit(make_distill_step_on_outputs(student, proj, spec))(state, t_out, batch)
+  two_state, two_m = jax.jit(distill_step(student, teacher, proj, spec, one_function=False))(state, t_out, batch)
   for a, b in zip(jax.tree.leaves(one_state.params), jax.tree.leaves(two_state.params)):
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
   np.testing.assert_allclose(float(two_m["loss"]), float(one_m["loss"]), rtol=1e-6)
@@ -266,8 +274,8 @@ def test_box_source_teacher_and_union_regions(setup_conv):
   regions ("teacher" and "union" == "gt"); detections under the score threshold give none
   ("teacher": nothing distilled; "union" == "gt")."""
   import dataclasses
-  from mambakd_jax.distill.step import make_distill_step_on_outputs, teacher_forward
   from mambakd_jax.models.heads.common import Detections
+  from mambakd_jax.train.step import teacher_forward
   cfg, spec, teacher, student, proj, t_vars, state, batch, step = setup_conv
   t_out = jax.jit(teacher_forward(teacher))(t_vars, batch)
 
@@ -277,7 +285,7 @@ def test_box_source_teacher_and_union_regions(setup_conv):
 
   def metrics(source, decode=None):
     sp = dataclasses.replace(spec, box_source=source, teacher_box_score=0.5)
-    return jax.jit(make_distill_step_on_outputs(student, proj, sp, teacher_decode=decode))(state, t_out, batch)[1]
+    return jax.jit(distill_step(student, teacher, proj, sp, decode, one_function=False))(state, t_out, batch)[1]
 
   gt = metrics("gt")
   assert int(gt["kd_num_common"]) > 0

@@ -1,5 +1,6 @@
 """KD baselines (distill/baselines.py) against naive numpy loops on small hand-made inputs."""
 
+import dataclasses
 import math
 
 import jax
@@ -584,11 +585,13 @@ def test_baseline_distill_step(name, label_kd, tiny_config):
   t_fns, t_mod = _fns(6)
   s_vars = s_mod.init(jax.random.PRNGKey(0), batch, False)
   t_vars = t_mod.init(jax.random.PRNGKey(1), batch, False)
+  from mambakd_jax.train.step import init_kd_params, make_step
   kd = bl.make_baseline(cfg, name)
-  kd_vars = bl.init_baseline(kd, s_fns, s_vars, t_fns, t_vars, batch, jax.random.PRNGKey(2))
+  kd = dataclasses.replace(kd, batch_transform=bl.label_kd_transform(t_fns.decode, label_kd))
+  kd_vars = init_kd_params(kd, s_fns, s_vars, t_fns, t_vars, batch, jax.random.PRNGKey(2))
   state = TrainState.create({"detector": s_vars["params"], "kd": kd_vars}, optax.adam(1e-2),
                             jax.random.PRNGKey(3))
-  step = jax.jit(bl.make_baseline_distill_step(s_fns, t_fns, kd, label_kd_thresh=label_kd))
+  step = jax.jit(make_step(s_fns, kd=kd, teacher_fns=t_fns))
   new, m = step(state, t_vars, batch)
   np.testing.assert_allclose(float(m["loss"]), kd.det_loss_weight * float(m["loss_gt"]) + float(m["loss_kd"]),
                              rtol=1e-5)
@@ -640,11 +643,14 @@ def test_sparsekd_label_kd_step_threshold(tiny_config):
   s_fns = types.SimpleNamespace(apply=s_fns.apply, loss=pos, decode=s_fns.decode)
   s_vars = s_mod.init(jax.random.PRNGKey(0), batch, False)
   t_vars = t_mod.init(jax.random.PRNGKey(1), batch, False)
-  kd = bl.make_baseline(cfg, "sparsekd")
+  from mambakd_jax.train.step import make_step
   state = TrainState.create({"detector": s_vars["params"], "kd": {}}, optax.adam(1e-2), jax.random.PRNGKey(3))
   out = {}
   for thr in (0.0, 1.01):
-    step = jax.jit(bl.make_baseline_distill_step(s_fns, t_fns, kd, label_kd_thresh=thr, label_kd_gt_iou=0.1))
+    cfg.distill.baseline.sparsekd_score_thresh = thr
+    cfg.distill.baseline.sparsekd_label_gt_iou = 0.1
+    kd = bl.make_baseline(cfg, "sparsekd", teacher_decode=t_fns.decode)
+    step = jax.jit(make_step(s_fns, kd=kd, teacher_fns=t_fns))
     out[thr] = jax.device_get(step(state, t_vars, batch)[1])
   n_gt = int(np.sum(_gt()["gt_mask"]))
   assert int(out[0.0]["kd_label_boxes"]) == 4 and int(out[0.0]["num_pos"]) == n_gt + 4   # 2 free slots each
@@ -705,19 +711,20 @@ def test_sparsekd_pipeline_knobs(tmp_path, monkeypatch):
   from mambakd_jax.train import loop
   cfg, t_cfg, t_vars, ds = _tiny_sparsekd_setup(monkeypatch)
   seen = {}
-  real_step = bl.make_baseline_distill_step
+  real_transform = bl.label_kd_transform
 
   def record_step(*args, **kwargs):
     seen["step_kwargs"] = kwargs
-    return real_step(*args, **kwargs)
+    return real_transform(*args, **kwargs)
 
   def fake_loop(**kw):
     seen["state"] = kw["make_state"]()
     return loop.LoopResult(state=seen["state"], history=[], steps_run=0, resumed_from=None, last_metrics={})
 
-  monkeypatch.setattr(bl, "make_baseline_distill_step", record_step)
+  from mambakd_jax.train import step as train_step
+  monkeypatch.setattr(bl, "label_kd_transform", record_step)
   monkeypatch.setattr(loop, "run_loop", fake_loop)
-  monkeypatch.setattr(bl, "init_baseline", lambda *a: {})    # SparseKD has no adapter (skips 2 traces)
+  monkeypatch.setattr(train_step, "init_kd_params", lambda *a: {})    # SparseKD has no adapter (skips 2 traces)
   # distill_student's keys: PRNGKey(seed + 1) split in (init, adapter, state)
   p_rng = jax.random.split(jax.random.PRNGKey(int(cfg.train.seed) + 1), 3)[0]
   plain = loop.detector_fns(cfg).init(p_rng, ds.get_batch([0], 0))

@@ -277,12 +277,13 @@ def test_center_kd_at_gt_cells():
   b, h, w, k, d, m = 2, 6, 7, 3, 10, 4
   th, sh = rng.normal(size=(b, h, w, k)), rng.normal(size=(b, h, w, k))
   td, sd = rng.normal(size=(b, h, w, d)), rng.normal(size=(b, h, w, d))
-  pcr, vs, stride = (-3.5, -3.0, -2.0, 3.5, 3.0, 2.0), (0.5, 0.5, 0.2), 2.0     # 1 m cells, 7 x 6
+  pcr = (-3.5, -3.0, -2.0, 3.5, 3.0, 2.0)     # a 7 x 6 map of 1 m cells
   boxes = np.zeros((b, m, 9), np.float32)
   boxes[..., 0] = rng.uniform(-4.5, 4.5, size=(b, m))     # some centres fall outside the grid
   boxes[..., 1] = rng.uniform(-3.5, 3.5, size=(b, m))
   gmask = rng.random((b, m)) < 0.8
-  cells, valid = losses.gt_centre_cells(jnp.asarray(boxes), jnp.asarray(gmask), h, w, pcr, vs, stride)
+  cx, cy, valid = losses.gt_centre_cells(jnp.asarray(boxes), jnp.asarray(gmask), h, w, pcr)
+  cells = cy * w + cx
   out = losses.center_kd(jnp.asarray(th), jnp.asarray(td), jnp.asarray(sh), jnp.asarray(sd), cells, valid)
   sig = lambda x: 1 / (1 + np.exp(-x))
   cls = reg = 0.0

@@ -89,15 +89,15 @@ def test_evaluate_custom_with_oracle_forward(tmp_path, monkeypatch):
   info["gt_boxes"] = np.r_[info["gt_boxes"], [[20.0, 0, -0.2, 4, 2, 1.5, 0, 0, 0]]].astype(np.float32)
   info["gt_names"] = np.r_[info["gt_names"], ["Car"]]
   info["num_lidar_pts"] = np.r_[info["num_lidar_pts"], [-1]]
-  r = pipeline.evaluate(c, None, {}, val)
+  r = pipeline.evaluate(c, {}, val)
   n_gt = r["num_gt"]
   assert r["num_samples"] == 4 and n_gt["Car"] > 0 and n_gt["Pedestrian"] > 0
   assert r["per_class_ap"] == pytest.approx({k: (1.0 if n_gt[k] else 0.0)
                                              for k in ("Car", "Pedestrian", "Motorcyclist")})
   assert list(r["per_class_ap"]) == ["Car", "Pedestrian", "Motorcyclist"]   # the paper's order
   shift["dx"] = 2.5
-  assert pipeline.evaluate(c, None, {}, val)["mAP"] == 0.0
-  assert pipeline.evaluate(c, None, {}, val, max_samples=1)["num_samples"] == 1
+  assert pipeline.evaluate(c, {}, val)["mAP"] == 0.0
+  assert pipeline.evaluate(c, {}, val, max_samples=1)["num_samples"] == 1
 
 
 def test_validation_curves_and_livox_table(tmp_path):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mambakd_jax.train import loop
+from mambakd_jax.train.step import make_step
 
 RTOL = 3e-2
 
@@ -37,7 +38,7 @@ def test_bf16_training_matches_fp32_and_keeps_fp32_state():
   losses = {}
   for name, f in (("fp32", fns), ("bf16", bf)):
     state = loop.create_state(cfg.train, variables, 10, jax.random.PRNGKey(1))
-    step = jax.jit(loop.make_train_step(f))
+    step = jax.jit(make_step(f))
     ls = []
     for b in batches:
       state, m = step(state, b)

@@ -42,6 +42,7 @@ WORKER = textwrap.dedent("""
     from mambakd_jax.config import make_config
     from mambakd_jax.data import buckets
     from mambakd_jax.train import loop
+    from mambakd_jax.train.step import make_step
 
     out, workdir, steps, die = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     pid, nproc = jax.process_index(), jax.process_count()
@@ -102,7 +103,7 @@ WORKER = textwrap.dedent("""
     sampler = loop.StepSampler(ds, batch_size=%(batch)d, seed=5)
     def make_state():
       return loop.create_state(cfg.train, fns.init(jax.random.PRNGKey(0), ex), steps, jax.random.PRNGKey(1))
-    step = sharding.jit_data_parallel(loop.make_train_step(fns, loop.lr_schedule(cfg.train, steps)), mesh)
+    step = sharding.jit_data_parallel(make_step(fns, loop.lr_schedule(cfg.train, steps)), mesh)
     res = loop.run_loop(workdir=os.path.join(workdir, "train"), train_config=cfg.train, state=None,
                         make_state=make_state, step_fn=traced(step, "train"), sampler=sampler,
                         total_steps=steps, mesh=mesh, desc="train", progress=False)
@@ -111,19 +112,19 @@ WORKER = textwrap.dedent("""
 
     # Distillation (the paper's KD step) from a stand-in teacher.
     from mambakd_jax.distill import projectors
-    from mambakd_jax.distill.step import DistillSpec, init_projector, make_distill_step
+    from mambakd_jax.distill.step import DistillSpec, paper_method
+    from mambakd_jax.train.step import init_kd_params
     ds.loads = []
     spec = DistillSpec(box_aware=True, voxel_size=VOXEL, point_cloud_range=PCR, head_stride=1.0)
     teacher, student = standin_fns(16), standin_fns(8)
     t_vars = teacher.init(jax.random.PRNGKey(7), ex)
-    proj = projectors.make_projector("conv1x1", 16, cfg.model)
+    method = paper_method(projectors.make_projector("conv1x1", 16, cfg.model), spec)
     def make_kd_state():
       s_vars = student.init(jax.random.PRNGKey(2), ex)
-      p = init_projector(proj, student.apply, s_vars, ex, jax.random.PRNGKey(3))
+      p = init_kd_params(method, student, s_vars, teacher, t_vars, ex, jax.random.PRNGKey(3))
       return loop.create_state(cfg.train, s_vars, steps, jax.random.PRNGKey(4), {"projector": p})
-    kd = sharding.jit_data_parallel(make_distill_step(student, teacher, proj, spec,
-                                                      loop.lr_schedule(cfg.train, steps)), mesh,
-                                    num_replicated_args=2)
+    kd = sharding.jit_data_parallel(make_step(student, loop.lr_schedule(cfg.train, steps), method, teacher),
+                                    mesh, num_replicated_args=2)
     sampler = loop.StepSampler(ds, batch_size=%(batch)d, seed=6)
     cfg.train.ckpt_every_steps = 100   # epoch ends only
     res = loop.run_loop(workdir=os.path.join(workdir, "distill"), train_config=cfg.train, state=None,

@@ -1,5 +1,6 @@
 """Input pipeline: static-shape batches, voxel bookkeeping vs a naive recomputation, determinism,
-resumable iterator state, eval iterator tokens, subset, TFDS round trip."""
+the training order (train/loop.StepSampler over the dataset: resumable, worker-count free), eval
+iterator tokens, subset, TFDS round trip."""
 
 import json
 import sys
@@ -73,30 +74,37 @@ def test_deterministic_and_epoch_dependent(cfg, workdir, train_ds):
   assert not np.array_equal(a["points"], c["points"])
 
 
-def test_iterator_state_roundtrip_and_workers(train_ds):
-  it = train_ds.iterator(2, num_workers=2)
+def test_step_sampler_state_roundtrip_and_workers(cfg, workdir, train_ds):
+  from mambakd_jax.train.loop import StepSampler
+  it = StepSampler(train_ds, 2, seed=0)   # train_ds loads on 2 sample threads
   assert it.steps_per_epoch == 4
-  first = [next(it) for _ in range(5)]
+  first = [it.batch(s)[1] for s in range(5)]
+  it.next_step = 5
   state = json.loads(json.dumps(it.get_state()))
-  assert state["epoch"] == 1 and state["step"] == 1
-  nxt = next(it)
+  assert state["next_step"] == 5
+  nxt = it.batch(5)[1]
   it.close()
-  it2 = train_ds.iterator(2, num_workers=0)
+  c = make_config("tiny")
+  c.data.synthetic = cfg.data.synthetic
+  c.data.num_workers = 0
+  serial = pipeline.make_dataset(c, "train", True, workdir=workdir, progress=False)
+  it2 = StepSampler(serial, 2, seed=0)
   it2.set_state(state)
-  again = next(it2)
+  again = it2.batch(it2.next_step)[1]
   for k in nxt:
     np.testing.assert_array_equal(nxt[k], again[k])
   # same sequence without workers
-  it3 = train_ds.iterator(2, num_workers=0)
-  for want in first[:2]:
-    got = next(it3)
+  for s, want in enumerate(first[:2]):
+    got = it2.batch(s)[1]
     np.testing.assert_array_equal(got["gt_boxes"], want["gt_boxes"])
   with pytest.raises(ValueError, match="batch_size"):
-    it3.set_state(dict(state, batch_size=3))
+    it2.set_state(dict(state, batch_size=3))
 
 
 def test_epoch_shuffle_is_a_permutation(train_ds):
-  o0, o1 = train_ds.epoch_order(0, True), train_ds.epoch_order(1, True)
+  from mambakd_jax.train.loop import StepSampler
+  it = StepSampler(train_ds, 2, seed=0)
+  o0, o1 = (np.concatenate([it.indices(e * 4 + s)[1] for s in range(4)]) for e in (0, 1))
   assert sorted(o0) == list(range(len(train_ds))) == sorted(o1)
   assert not np.array_equal(o0, o1)
 
@@ -114,6 +122,16 @@ def test_eval_iterator_tokens(val_ds):
   raw = val_ds[0]["gt_boxes"]
   inr = np.all(np.abs(raw[:, :2]) < 12.8, axis=1)
   np.testing.assert_allclose(b["gt_boxes"][0][b["gt_mask"][0]], raw[inr][:val_ds.M])
+
+
+def test_eval_iterator_same_with_and_without_threads(val_ds):
+  threaded = list(val_ds.eval_iterator(3, num_workers=2))
+  serial = list(val_ds.eval_iterator(3, num_workers=0))
+  assert len(threaded) == len(serial) == -(-len(val_ds) // 3)
+  for (a, ta), (b, tb) in zip(threaded, serial):
+    assert ta == tb
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k])
 
 
 def test_subsampling_and_truncation(cfg, workdir):
@@ -178,21 +196,3 @@ def test_tfds_roundtrip(val_ds, tmp_path):
     np.testing.assert_array_equal(rec["points"], ref["points"])
     np.testing.assert_array_equal(rec["gt_boxes"], ref["gt_boxes"])
   assert "tensorflow" not in sys.modules
-
-
-def test_grain_map_dataset_matches_iterator(train_ds):
-  g = train_ds.as_grain(2, epoch=0)
-  assert len(g) == 4
-  it = train_ds.iterator(2, num_workers=0)
-  for k in range(2):
-    want = next(it)
-    got = g[k]
-    for key in want:
-      np.testing.assert_array_equal(got[key], want[key])
-  gi = iter(g.to_iter_dataset())
-  next(gi)
-  st = gi.get_state()
-  b1 = next(gi)
-  gi2 = iter(g.to_iter_dataset())
-  gi2.set_state(st)
-  np.testing.assert_array_equal(next(gi2)["points"], b1["points"])

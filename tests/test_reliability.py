@@ -19,6 +19,7 @@ import pytest
 
 from mambakd_jax.train import checkpoint as ckpt_lib
 from mambakd_jax.train import loop
+from mambakd_jax.train.step import make_step
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOTAL = 6
@@ -45,7 +46,7 @@ def _fns():
     from test_distill_step import make_batch, standin_fns
     fns = standin_fns(8)
     _FNS["fns"] = fns
-    _FNS["step"] = jax.jit(loop.make_train_step(fns))
+    _FNS["step"] = jax.jit(make_step(fns))
     _FNS["vars"] = jax.jit(fns.init)(jax.random.PRNGKey(0), make_batch(0, b=2))
   return _FNS
 

@@ -19,6 +19,7 @@ WORKER = textwrap.dedent(f"""
     from test_distill_step import StandInDataset, make_batch, standin_fns
     from mambakd_jax.config import make_config
     from mambakd_jax.train import loop
+    from mambakd_jax.train.step import make_step
     workdir, out = sys.argv[1], sys.argv[2]
     cfg = make_config("tiny")
     cfg.train.ckpt_every_steps = 1
@@ -29,7 +30,7 @@ WORKER = textwrap.dedent(f"""
     sampler = loop.StepSampler(StandInDataset(8), batch_size=2, seed=3)
     variables = jax.jit(fns.init)(jax.random.PRNGKey(0), make_batch(0, b=2))
     state = loop.create_state(cfg.train, variables, {TOTAL}, jax.random.PRNGKey(1))
-    jstep = jax.jit(loop.make_train_step(fns))
+    jstep = jax.jit(make_step(fns))
     def slow_step(s, b):
       time.sleep(0.15)     # leaves time to kill the process mid-run
       return jstep(s, b)
@@ -104,6 +105,7 @@ def test_nonfinite_steps_stop_with_clear_error(tmp_path):
   from test_distill_step import StandInDataset, make_batch, standin_fns
   from mambakd_jax.config import make_config
   from mambakd_jax.train import loop
+  from mambakd_jax.train.step import make_step
   cfg = make_config("tiny")
   cfg.train.max_nonfinite_in_row = 3
   base = standin_fns(8)
@@ -114,4 +116,4 @@ def test_nonfinite_steps_stop_with_clear_error(tmp_path):
   state = loop.create_state(cfg.train, variables, 10, jax.random.PRNGKey(1))
   with pytest.raises(FloatingPointError, match="3 steps in a row"):
     loop.run_loop(workdir=str(tmp_path), train_config=cfg.train, state=state,
-                  step_fn=jax.jit(loop.make_train_step(fns)), sampler=sampler, total_steps=10, progress=False)
+                  step_fn=jax.jit(make_step(fns)), sampler=sampler, total_steps=10, progress=False)

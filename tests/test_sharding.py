@@ -16,6 +16,7 @@ WORKER = textwrap.dedent("""
     from test_distill_step import make_batch, standin_fns
     from mambakd_jax.config import make_config
     from mambakd_jax.train import loop, sharding
+    from mambakd_jax.train.step import make_step
     assert jax.device_count() == int(sys.argv[2]), jax.devices()
     cfg = make_config("tiny")
     fns = standin_fns(8)
@@ -23,7 +24,7 @@ WORKER = textwrap.dedent("""
     variables = jax.jit(fns.init)(jax.random.PRNGKey(0), batches[0])
     state = loop.create_state(cfg.train, variables, 10, jax.random.PRNGKey(1))
     mesh = sharding.make_mesh(("data",))
-    step = sharding.jit_data_parallel(loop.make_train_step(fns), mesh)
+    step = sharding.jit_data_parallel(make_step(fns), mesh)
     state = sharding.replicate(state, mesh)
     for b in batches:
       batch = sharding.shard_batch(b, mesh)

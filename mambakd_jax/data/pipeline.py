@@ -1,16 +1,20 @@
-"""The input pipeline: info records -> augmented samples -> static-shape batches (data/batch.py).
+"""The input pipeline: info records -> augmented samples -> static-shape batches (ops/batch_spec.py).
 
     ds = make_dataset(config, "train", train=True, workdir=wd)
-    it = ds.iterator(batch_size=2)          # infinite, epoch-seeded shuffling, thread-pool loading
-    batch = next(it); state = it.get_state()  # JSON-able; it2 = ds.iterator(2); it2.set_state(state)
+    sampler = StepSampler(ds, batch_size=2, seed=config.train.seed)   # train/loop.py: the training order
+    epoch, batch = sampler.batch(step)
     for batch, tokens in make_dataset(config, "val", train=False, workdir=wd).eval_iterator(2): ...
 
-Determinism: sample i of epoch e is processed with `np.random.default_rng([seed, e, i])`, the epoch
-order with `default_rng([seed, 7919, e])`, so batches depend only on (seed, epoch, step), never on
-worker count or timing. Points are cropped to the half-open point-cloud range; clouds over
-P = max_points are subsampled without replacement (train: a random subset; eval: a fixed-seed
-subset); boxes are kept when their centre lies inside the xy range and beyond M = max_boxes the
-first M are kept. Prepared infos and the GT database are cached in `<workdir>/cache`.
+One seed rule. The training order is StepSampler's: epoch e is `default_rng([train.seed, e])
+.permutation(n)` and step s takes its slice. Sample i of epoch e is augmented with
+`default_rng([data.seed, e, i])` (GT sampling, global augmentation, point shuffle, subsampling), so
+for a given config and dataroot a batch depends only on the step, never on worker count, timing or
+which process loads which rows. Evaluation (`eval_iterator`) goes in order, unaugmented, its
+subsampling seeded with `default_rng([data.seed, 104729, i])`; `config.data.subset` picks its
+training subset with `default_rng([data.seed, 31337])`. Points are cropped to the half-open
+point-cloud range; clouds over P = max_points are subsampled without replacement; boxes are kept
+when their centre lies inside the xy range and beyond M = max_boxes the first M are kept.
+Prepared infos and the GT database are cached in `<workdir>/cache`.
 """
 
 from __future__ import annotations
@@ -34,10 +38,9 @@ from mambakd_jax.data import custom as custom_fmt
 from mambakd_jax.data import gt_database as gtdb
 from mambakd_jax.data import nuscenes as nu
 from mambakd_jax.data import synthetic
-from mambakd_jax.data.batch import BATCH_KEYS
 from mambakd_jax.data.voxelize import voxelize
+from mambakd_jax.ops.batch_spec import BATCH_KEYS
 
-_ORDER_SALT = 7919
 _EVAL_SALT = 104729
 
 
@@ -253,8 +256,12 @@ class Dataset:
 
   def get_batch(self, indices: Sequence[int], epoch: int = 0,
                 rng: Optional[np.random.Generator] = None) -> Dict[str, np.ndarray]:
-    """Stacks samples `indices` of `epoch` -> a batch dict per data/batch.py. `rng` is unused
-    (per-sample generators come from (seed, epoch, index)); accepted for the contract."""
+    """Stacks samples `indices` of `epoch` -> a batch dict per ops/batch_spec.py, the samples
+    loaded on config.data.num_workers threads when > 1.
+
+    `rng` (the per-step generator train/loop.StepSampler passes) is not drawn from: each sample's
+    randomness is `default_rng([data.seed, epoch, i])`, so a process's rows of a batch equal those
+    rows of the one-process batch."""
     del rng
     idx = [int(i) for i in indices]
     workers = int(self.cfg.num_workers)
@@ -290,205 +297,34 @@ class Dataset:
         self._split_rungs = ((vr[k],), (pr[k],))
       return self._split_rungs
 
-  def __getstate__(self):
-    """Picklable (for grain's worker processes): drops the thread pool and lock."""
-    st = dict(self.__dict__)
-    st["_pool"], st["_lock"] = None, None
-    return st
-
-  def __setstate__(self, st):
-    self.__dict__.update(st)
-    self._lock = threading.Lock()
-
-  def as_grain(self, batch_size: int, epoch: int, *, shuffle: Optional[bool] = None,
-               drop_remainder: Optional[bool] = None):
-    """One epoch as a `grain.MapDataset` of batch dicts (same batches as `iterator`).
-
-    For worker processes: `ds.as_grain(2, e).to_iter_dataset().mp_prefetch(
-    grain.MultiprocessingOptions(num_workers=2))` (spawned workers: call it under
-    `if __name__ == "__main__":`); its iterator has grain's JSON-able get_state/set_state.
-    """
-    import grain  # pylint: disable=g-import-not-at-top
-    shuffle = self.train if shuffle is None else shuffle
-    drop = self.train if drop_remainder is None else drop_remainder
-    order = self.epoch_order(epoch, shuffle).tolist()
-    return (grain.MapDataset.source(order).map(_ItemFn(self, int(epoch)))
-            .batch(int(batch_size), drop_remainder=drop, batch_fn=_stack_items))
-
-  # ---- iteration -------------------------------------------------------------------------
-  def epoch_order(self, epoch: int, shuffle: bool) -> np.ndarray:
-    n = len(self)
-    if not shuffle:
-      return np.arange(n)
-    return np.random.default_rng([self.seed, _ORDER_SALT, int(epoch)]).permutation(n)
-
-  def steps_per_epoch(self, batch_size: int, drop_remainder: bool = True) -> int:
-    n = len(self)
-    return n // batch_size if drop_remainder else -(-n // batch_size)
-
-  def iterator(self, batch_size: int, *, shuffle: Optional[bool] = None,
-               drop_remainder: Optional[bool] = None, num_workers: Optional[int] = None,
-               num_epochs: Optional[int] = None, prefetch: int = 2) -> "BatchIterator":
-    """Batches over epochs (infinite when num_epochs is None). Defaults: shuffle and drop the
-    remainder when training."""
-    return BatchIterator(self, batch_size,
-                         shuffle=self.train if shuffle is None else shuffle,
-                         drop_remainder=self.train if drop_remainder is None else drop_remainder,
-                         num_workers=int(self.cfg.num_workers if num_workers is None else num_workers),
-                         num_epochs=num_epochs, prefetch=prefetch)
-
   def eval_iterator(self, batch_size: int, num_workers: Optional[int] = None
                     ) -> Iterator[Tuple[Dict[str, np.ndarray], List[str]]]:
     """One pass in order, no augmentation -> (batch, tokens). The last batch is padded by
-    repeating its last sample; padded entries have token ''."""
-    it = BatchIterator(self, batch_size, shuffle=False, drop_remainder=False,
-                       num_workers=int(self.cfg.num_workers if num_workers is None else num_workers),
-                       num_epochs=1, prefetch=2, force_eval=True)
-    for batch, idx in it.iter_with_indices():
-      yield batch, [self.tokens[i] if i >= 0 else "" for i in idx]
-
-
-class _ItemFn:
-  """Picklable map function: sample index -> static-shape sample of a fixed epoch."""
-
-  def __init__(self, ds: Dataset, epoch: int):
-    self.ds, self.epoch = ds, epoch
-
-  def __call__(self, i: int) -> Dict[str, np.ndarray]:
-    return self.ds.get_item(int(i), self.epoch)
-
-
-def _stack_items(items: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
-  return {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
-
-
-class BatchIterator:
-  """Deterministic batches with a JSON-able position (`get_state` / `set_state`)."""
-
-  def __init__(self, ds: Dataset, batch_size: int, *, shuffle: bool, drop_remainder: bool,
-               num_workers: int, num_epochs: Optional[int], prefetch: int = 2,
-               force_eval: bool = False):
+    repeating its last sample; padded entries have token ''. With `num_workers` > 0 (default
+    config.data.num_workers) samples load on that many threads, one batch ahead of the caller."""
     if batch_size < 1:
       raise ValueError(f"batch_size={batch_size} must be >= 1")
-    if drop_remainder and len(ds) < batch_size:
-      raise ValueError(f"split {ds.split!r} has {len(ds)} samples, fewer than batch_size={batch_size}")
-    self.ds = ds
-    self.batch_size = int(batch_size)
-    self.shuffle = bool(shuffle)
-    self.drop_remainder = bool(drop_remainder)
-    self.num_workers = max(0, int(num_workers))
-    self.num_epochs = num_epochs
-    self.prefetch = max(1, int(prefetch))
-    self.force_eval = force_eval
-    self.epoch = 0
-    self.step = 0          # batches already produced in `epoch`
-    self._pool: Optional[cf.ThreadPoolExecutor] = None
-    self._queue: collections.deque = collections.deque()
-    self._next_plan = (0, 0)
+    workers = max(0, int(self.cfg.num_workers if num_workers is None else num_workers))
+    n = len(self)
+    starts = list(range(0, n, int(batch_size)))
+    load = lambda i: self.get_item(i, 0, augment=False)
+    pool = cf.ThreadPoolExecutor(workers, thread_name_prefix="mambakd-eval") if workers else None
 
-  @property
-  def steps_per_epoch(self) -> int:
-    return self.ds.steps_per_epoch(self.batch_size, self.drop_remainder)
+    def submit(start: int):
+      idx = range(start, min(start + batch_size, n))
+      return [pool.submit(load, i) for i in idx] if pool else idx
 
-  def get_state(self) -> Dict[str, Any]:
-    return {"epoch": int(self.epoch), "step": int(self.step), "seed": self.ds.seed,
-            "batch_size": self.batch_size, "num_samples": len(self.ds)}
-
-  def set_state(self, state: Dict[str, Any]) -> None:
-    for k in ("epoch", "step"):
-      if k not in state:
-        raise ValueError(f"iterator state lacks {k!r}: {state}")
-    if state.get("batch_size", self.batch_size) != self.batch_size:
-      raise ValueError(f"iterator state has batch_size {state['batch_size']}, this iterator {self.batch_size}")
-    if state.get("num_samples", len(self.ds)) != len(self.ds):
-      raise ValueError(f"iterator state was for {state['num_samples']} samples, dataset has {len(self.ds)}")
-    self._drain()
-    self.epoch, self.step = int(state["epoch"]), int(state["step"])
-    self._next_plan = (self.epoch, self.step)
-
-  def _plan(self, epoch: int, step: int) -> Tuple[np.ndarray, np.ndarray]:
-    order = self.ds.epoch_order(epoch, self.shuffle)
-    sl = order[step * self.batch_size:(step + 1) * self.batch_size]
-    idx = sl.copy()
-    valid = np.ones(len(sl), bool)
-    if len(sl) < self.batch_size:
-      pad = self.batch_size - len(sl)
-      idx = np.concatenate([sl, np.full(pad, sl[-1])])
-      valid = np.concatenate([valid, np.zeros(pad, bool)])
-    return idx, np.where(valid, idx, -1)
-
-  def _advance(self, epoch: int, step: int) -> Optional[Tuple[int, int]]:
-    """(epoch, step) of the batch after (epoch, step); None when finished."""
-    step += 1
-    if step >= self.steps_per_epoch:
-      epoch, step = epoch + 1, 0
-    if self.num_epochs is not None and epoch >= self.num_epochs:
-      return None
-    return epoch, step
-
-  def _make(self, epoch: int, step: int):
-    idx, marked = self._plan(epoch, step)
-    if self.force_eval:
-      items = [self.ds.get_item(int(i), 0, augment=False) for i in idx]
-    else:
-      items = [self.ds.get_item(int(i), epoch) for i in idx]
-    return self.ds.stack(items), marked
-
-  def _fill(self) -> None:
-    if self.num_workers > 0 and self._pool is None:
-      self._pool = cf.ThreadPoolExecutor(self.num_workers, thread_name_prefix="mambakd-data")
-    depth = self.prefetch * max(1, self.num_workers)
-    while len(self._queue) < depth and self._next_plan is not None:
-      e, s = self._next_plan
-      if self.num_epochs is not None and e >= self.num_epochs:
-        self._next_plan = None
-        break
-      if self.steps_per_epoch == 0:
-        self._next_plan = None
-        break
-      fut = self._pool.submit(self._make, e, s) if self._pool else None
-      self._queue.append((e, s, fut))
-      self._next_plan = self._advance(e, s)
-
-  def _drain(self) -> None:
-    while self._queue:
-      _, _, fut = self._queue.popleft()
-      if fut is not None:
-        fut.cancel()
-    self._next_plan = (self.epoch, self.step)
-
-  def _next_with_indices(self):
-    self._fill()
-    if not self._queue:
-      raise StopIteration
-    e, s, fut = self._queue.popleft()
-    batch, marked = fut.result() if fut is not None else self._make(e, s)
-    nxt = self._advance(e, s)
-    if nxt is None:
-      self.epoch, self.step = (self.num_epochs, 0)
-    else:
-      self.epoch, self.step = nxt
-    return batch, marked
-
-  def __iter__(self) -> "BatchIterator":
-    return self
-
-  def __next__(self) -> Dict[str, np.ndarray]:
-    return self._next_with_indices()[0]
-
-  def iter_with_indices(self):
-    while True:
-      try:
-        yield self._next_with_indices()
-      except StopIteration:
-        self.close()
-        return
-
-  def close(self) -> None:
-    self._drain()
-    if self._pool is not None:
-      self._pool.shutdown(wait=True, cancel_futures=True)
-      self._pool = None
+    try:
+      pending = submit(starts[0]) if starts else None
+      for k, start in enumerate(starts):
+        cur, pending = pending, (submit(starts[k + 1]) if k + 1 < len(starts) else None)
+        items = [f.result() for f in cur] if pool else [load(i) for i in cur]
+        real = len(items)
+        items += [items[-1]] * (batch_size - real)
+        yield self.stack(items), self.tokens[start:start + real] + [""] * (batch_size - real)
+    finally:
+      if pool is not None:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _infos_cache(workdir: str, tag: Dict[str, Any], build) -> List[Dict]:

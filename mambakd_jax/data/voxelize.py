@@ -19,6 +19,10 @@ from typing import NamedTuple, Sequence, Tuple
 
 import numpy as np
 
+from mambakd_jax.ops.grid import grid_size, spatial_shape
+
+__all__ = ["VoxelizationResult", "grid_size", "spatial_shape", "voxelize", "voxelize_jax"]
+
 
 class VoxelizationResult(NamedTuple):
   """Output of `voxelize`; all arrays are numpy, V = max_voxels, P = number of input points.
@@ -42,32 +46,6 @@ class VoxelizationResult(NamedTuple):
   num_dropped_nonfinite: int
   num_dropped_capacity: int
   num_out_of_range: int
-
-
-def grid_size(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -> Tuple[int, int, int]:
-  """(X, Y, Z) number of voxels per axis: `round((max - min) / voxel)` (spconv / OpenPCDet)."""
-  pcr = np.asarray(point_cloud_range, dtype=np.float64)
-  vs = np.asarray(voxel_size, dtype=np.float64)
-  if pcr.shape != (6,):
-    raise ValueError(f"point_cloud_range must have 6 values (xmin,ymin,zmin,xmax,ymax,zmax), got shape {pcr.shape}")
-  if vs.shape != (3,):
-    raise ValueError(f"voxel_size must have 3 values (vx,vy,vz), got shape {vs.shape}")
-  if not np.all(np.isfinite(pcr)) or not np.all(np.isfinite(vs)):
-    raise ValueError("point_cloud_range and voxel_size must be finite")
-  if np.any(vs <= 0):
-    raise ValueError(f"voxel_size must be positive, got {vs.tolist()}")
-  if np.any(pcr[3:] <= pcr[:3]):
-    raise ValueError(f"point_cloud_range max must exceed min on every axis, got {pcr.tolist()}")
-  g = np.round((pcr[3:] - pcr[:3]) / vs).astype(np.int64)
-  if np.any(g < 1):
-    raise ValueError(f"grid size {g.tolist()} has an empty axis")
-  return int(g[0]), int(g[1]), int(g[2])
-
-
-def spatial_shape(point_cloud_range: Sequence[float], voxel_size: Sequence[float]) -> Tuple[int, int, int]:
-  """(Z, Y, X) sparse shape of the grid."""
-  gx, gy, gz = grid_size(point_cloud_range, voxel_size)
-  return gz, gy, gx
 
 
 _DENSE_TABLE_MAX_CELLS = 1 << 26

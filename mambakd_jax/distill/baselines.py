@@ -4,7 +4,8 @@ Every method is a flax linen module holding its learnable adapters (if the metho
 `__call__(student_out, teacher_out, batch) -> (loss, metrics)` computes the KD loss that is added to
 the student's detection loss. Teacher outputs are wrapped in `stop_gradient` inside every module.
 
-Uniform API (what `distill/step.py` calls):
+Uniform API: `make_baseline(config)` returns a `train.step.KDMethod` (the same protocol as the
+paper's method, `distill/step.py: paper_method`), so `train.step.make_step` trains every method:
 
     kd = make_baseline(config)                       # config.distill.method picks the method
     adapter_vars = kd.init(rng, student_out, teacher_out, batch)   # {} if no adapter
@@ -12,11 +13,11 @@ Uniform API (what `distill/step.py` calls):
     total = kd.det_loss_weight * det_loss + loss     # itKD halves the det loss (lambda=0.5)
 
 `student_out` / `teacher_out` are `DetectorOutput`s; `batch` is the dict of `data/batch.py` (only
-`gt_boxes`, `gt_labels`, `gt_mask` are read). The registry `BASELINES` maps each method name to its
-module class; `make_baseline` builds it from `config.distill.baseline` knobs. `init_baseline` and
-`make_baseline_distill_step` are the training glue (state.params = {"detector", "kd"}); SparseKD's
-teacher-guided init (`sparsekd_init`) and label KD (`merge_teacher_labels`, `label_kd_thresh` of
-the step) live here too; `sparsekd_options(config)` reads their knobs for the pipeline.
+`gt_boxes`, `gt_labels`, `gt_mask` are read). `BASELINES` maps each method name to its module
+class; `make_baseline` builds it from `config.distill.baseline` knobs (adapter variables under
+state.params["kd"]). SparseKD's teacher-guided init (`sparsekd_init`, the method's `init_student`)
+and label KD (`label_kd_transform`, its `batch_transform`) live here too; `sparsekd_options(config)`
+reads their knobs.
 
 BEV maps are `(B, H, W, C)` covering `config.data.point_cloud_range` (cell size = range / size, so
 any map resolution works). Each method follows its public code: CVMI-Lab/SparseKD
@@ -36,10 +37,13 @@ import numpy as np
 from flax import traverse_util
 
 from mambakd_jax.config import knob
+from mambakd_jax.distill import losses as kdl
+from mambakd_jax.distill.losses import bev_cell_size, gt_centre_cells
 from mambakd_jax.models.heads.targets import gaussian_radius
 from mambakd_jax.models.outputs import DetectorOutput, HeadOutput, select_level
 from mambakd_jax.ops.boxes import rotated_iou_bev
 from mambakd_jax.ops.voxels import SparseVoxels
+from mambakd_jax.train.step import KDMethod
 
 Array = jax.Array
 Metrics = Dict[str, Array]
@@ -47,32 +51,6 @@ Metrics = Dict[str, Array]
 # ---------------------------------------------------------------------------------------------
 # Geometry helpers (pure functions).
 # ---------------------------------------------------------------------------------------------
-
-
-def bev_cell_size(pc_range: Sequence[float], height: int, width: int) -> Tuple[float, float]:
-  """Metric size (cell_x, cell_y) of one cell of a (H, W) BEV map covering `pc_range`."""
-  if len(pc_range) != 6:
-    raise ValueError(f"point_cloud_range must have 6 values, got {len(pc_range)}")
-  return ((pc_range[3] - pc_range[0]) / width, (pc_range[4] - pc_range[1]) / height)
-
-
-def gt_center_cells(gt_boxes: Array, gt_mask: Array, height: int, width: int,
-                    pc_range: Sequence[float]) -> Tuple[Array, Array, Array]:
-  """Integer BEV cell of every GT centre.
-
-  Args:
-    gt_boxes: (B, M, >=2) metric boxes. gt_mask: (B, M) bool.
-  Returns:
-    (cx (B, M) int32, cy (B, M) int32, valid (B, M) bool): valid = real box whose centre lies on
-    the map. The flat index of a valid centre is cy * W + cx.
-  """
-  cell_x, cell_y = bev_cell_size(pc_range, height, width)
-  fx = (gt_boxes[..., 0] - pc_range[0]) / cell_x
-  fy = (gt_boxes[..., 1] - pc_range[1]) / cell_y
-  cx = jnp.floor(fx).astype(jnp.int32)
-  cy = jnp.floor(fy).astype(jnp.int32)
-  valid = gt_mask & (cx >= 0) & (cx < width) & (cy >= 0) & (cy < height)
-  return jnp.where(valid, cx, 0), jnp.where(valid, cy, 0), valid
 
 
 def gt_gaussian_map(gt_boxes: Array, gt_mask: Array, height: int, width: int,
@@ -89,7 +67,7 @@ def gt_gaussian_map(gt_boxes: Array, gt_mask: Array, height: int, width: int,
     (B, H, W) float32 in [0, 1].
   """
   cell_x, cell_y = bev_cell_size(pc_range, height, width)
-  cx, cy, valid = gt_center_cells(gt_boxes, gt_mask, height, width, pc_range)
+  cx, cy, valid = gt_centre_cells(gt_boxes, gt_mask, height, width, pc_range)
   valid = valid & (gt_boxes[..., 3] > 0) & (gt_boxes[..., 4] > 0)
   r = gaussian_radius(gt_boxes[..., 3] / cell_x, gt_boxes[..., 4] / cell_y, min_overlap)
   r = jnp.maximum(jnp.floor(r), float(min_radius))                      # (B, M)
@@ -163,27 +141,15 @@ def match_voxels(teacher: SparseVoxels, student: SparseVoxels) -> Tuple[Array, A
   """For each teacher voxel row, the student row with the same (batch, z, y, x) coordinate.
 
   Both must share spatial_shape. Returns (student_row (Nt,) int32, found (Nt,) bool); found is
-  False for padded teacher rows and teacher voxels absent in the student.
+  False for padded teacher rows and teacher voxels absent in the student (`losses.match_voxels`
+  with the roles of the two sets swapped).
   """
   if tuple(teacher.spatial_shape) != tuple(student.spatial_shape):
     raise ValueError(f"teacher spatial_shape {teacher.spatial_shape} != student "
                      f"{student.spatial_shape}; voxel matching needs one grid")
-  z, y, x = (int(v) for v in teacher.spatial_shape)
   b = max(int(teacher.batch_size), int(student.batch_size))
-  if b * z * y * x >= 2 ** 31 - 1:
-    raise ValueError(f"voxel grid {b}x{z}x{y}x{x} too large for int32 keys")
-
-  def key(v: SparseVoxels) -> Array:
-    c = v.coords.astype(jnp.int32)
-    k = ((c[:, 0] * z + c[:, 1]) * y + c[:, 2]) * x + c[:, 3]
-    return jnp.where(v.mask, k, jnp.int32(2 ** 31 - 1))
-
-  ks, kt = key(student), key(teacher)
-  order = jnp.argsort(ks)
-  sorted_ks = ks[order]
-  pos = jnp.clip(jnp.searchsorted(sorted_ks, kt), 0, ks.shape[0] - 1)
-  found = teacher.mask & (sorted_ks[pos] == kt)
-  return jnp.where(found, order[pos], 0).astype(jnp.int32), found
+  return kdl.match_voxels(student.coords, student.mask, teacher.coords, teacher.mask,
+                          teacher.spatial_shape, b)
 
 
 def match_queries_to_gt(head: HeadOutput, gt_boxes: Array, gt_mask: Array,
@@ -193,7 +159,7 @@ def match_queries_to_gt(head: HeadOutput, gt_boxes: Array, gt_mask: Array,
   Returns (query index (B, M) int32, valid (B, M) bool = GT on map and distance <= radius cells).
   """
   _, h, w, _ = head.heatmap.shape
-  cx, cy, valid = gt_center_cells(gt_boxes, gt_mask, h, w, pc_range)
+  cx, cy, valid = gt_centre_cells(gt_boxes, gt_mask, h, w, pc_range)
   qx = (head.query_index % w).astype(jnp.float32)
   qy = (head.query_index // w).astype(jnp.float32)
   d2 = ((qx[:, None, :] - cx[..., None]) ** 2 + (qy[:, None, :] - cy[..., None]) ** 2)  # (B,M,Q)
@@ -228,7 +194,7 @@ def object_codes(student: HeadOutput, teacher: HeadOutput, gt_boxes: Array, gt_m
   if (student.dense_boxes is not None and teacher.dense_boxes is not None
       and student.dense_boxes.shape == teacher.dense_boxes.shape):
     _, h, w, _ = teacher.dense_boxes.shape
-    cx, cy, valid = gt_center_cells(gt_boxes, gt_mask, h, w, pc_range)
+    cx, cy, valid = gt_centre_cells(gt_boxes, gt_mask, h, w, pc_range)
     return gather_cells(student.dense_boxes, cx, cy), gather_cells(teacher.dense_boxes, cx, cy), valid
   qs, vs = match_queries_to_gt(student, gt_boxes, gt_mask, pc_range, radius)
   qt, vt = match_queries_to_gt(teacher, gt_boxes, gt_mask, pc_range, radius)
@@ -662,7 +628,7 @@ class ITKD(nn.Module):
     d_t = run(dec, z_t)
     s_out = lift(run(dec, z_s))
     boxes, gmask = jnp.asarray(batch["gt_boxes"]), jnp.asarray(batch["gt_mask"])
-    cx, cy, valid = gt_center_cells(boxes, gmask, ft.shape[1], ft.shape[2], self.pc_range)
+    cx, cy, valid = gt_centre_cells(boxes, gmask, ft.shape[1], ft.shape[2], self.pc_range)
 
     def l1(a, b):
       return jnp.mean(jnp.abs(a - b))
@@ -678,7 +644,7 @@ class ITKD(nn.Module):
 
     th, sh = _teacher(teacher_out.head), student_out.head
     kcls = th.heatmap.shape[-1]
-    hx, hy, hvalid = gt_center_cells(boxes, gmask, th.heatmap.shape[1], th.heatmap.shape[2],
+    hx, hy, hvalid = gt_centre_cells(boxes, gmask, th.heatmap.shape[1], th.heatmap.shape[2],
                                      self.pc_range)
     cs, ct, ok = object_codes(sh, th, boxes, gmask, self.pc_range, self.match_radius)
     obj = hvalid & ok & (sh.heatmap.shape[1:3] == th.heatmap.shape[1:3])
@@ -703,15 +669,6 @@ BASELINES: Dict[str, type] = {
     "pointdistiller": PointDistillerKD,
     "itkd": ITKD,
 }
-
-
-class Baseline(NamedTuple):
-  """A ready-to-use baseline (see the module docstring for the call protocol)."""
-  name: str
-  module: nn.Module
-  init: Callable[..., Any]
-  loss: Callable[..., Tuple[Array, Metrics]]
-  det_loss_weight: float
 
 
 def build_baseline_module(name: str, config: Any) -> nn.Module:
@@ -742,8 +699,12 @@ def build_baseline_module(name: str, config: Any) -> nn.Module:
               str(knob(b, "bev_feature", "bev")))
 
 
-def make_baseline(config: Any, name: Optional[str] = None) -> Baseline:
-  """Builds the baseline `name` (default `config.distill.method`) with init/loss closures."""
+def make_baseline(config: Any, name: Optional[str] = None, teacher_decode: Optional[Callable] = None,
+                  teacher_config: Any = None) -> KDMethod:
+  """The baseline `name` (default `config.distill.method`) as a `train.step.KDMethod` (its adapter
+  variables under state.params["kd"]). For SparseKD, with `teacher_decode` it also gets its label
+  KD (`label_kd_transform`) and with `teacher_config` its teacher-guided init (`sparsekd_init`), as
+  configured by `sparsekd_options`; the pipeline passes both."""
   name = str(name or config.distill.method)
   module = build_baseline_module(name, config)
 
@@ -752,24 +713,32 @@ def make_baseline(config: Any, name: Optional[str] = None) -> Baseline:
     return module.init(rng, student_out, teacher_out, batch)
 
   def loss(adapter_vars: Any, student_out: DetectorOutput, teacher_out: DetectorOutput,
-           batch: Mapping[str, Array]) -> Tuple[Array, Metrics]:
-    return module.apply(adapter_vars, student_out, teacher_out, batch)
+           batch: Mapping[str, Array], rng: Optional[Array] = None) -> Tuple[Array, Metrics]:
+    l_kd, metrics = module.apply(adapter_vars, student_out, teacher_out, batch)
+    return l_kd, dict(metrics)
 
   det_w = 1.0 - float(knob(config.distill.baseline, "itkd_lambda", 0.5)) if name == "itkd" else 1.0
-  return Baseline(name, module, init, loss, det_w)
+  transform = init_student = None
+  if name == "sparsekd":
+    sk = sparsekd_options(config)
+    if teacher_decode is not None:
+      transform = label_kd_transform(teacher_decode, label_kd_thresh=sk.label_kd_thresh,
+                                     label_kd_gt_iou=sk.gt_iou_thresh)
+    if sk.tgi and teacher_config is not None:
+      init_student = lambda s_vars, t_vars: sparsekd_init(t_vars, s_vars, teacher_config.model, config.model)[0]
+  return KDMethod(name=name, param_key="kd", init=init, loss=loss, det_loss_weight=det_w,
+                  batch_transform=transform, init_student=init_student)
+
+
+def build(config: Any, teacher_config: Any, teacher_fns: Any, teacher_out_shape: Any) -> KDMethod:
+  """Registry entry of every baseline (`distill/registry.py`)."""
+  del teacher_out_shape   # the adapters take their shapes from the outputs at init
+  return make_baseline(config, teacher_decode=teacher_fns.decode, teacher_config=teacher_config)
 
 
 # ---------------------------------------------------------------------------------------------
-# Training glue: the distillation step of a baseline (mirrors distill/step.py for method "ours").
+# Training glue: SparseKD's teacher-guided init and label KD.
 # ---------------------------------------------------------------------------------------------
-
-
-def init_baseline(kd: Baseline, student_fns: Any, student_variables: Any, teacher_fns: Any,
-                  teacher_variables: Any, batch: Mapping[str, Any], rng: Array) -> Any:
-  """Initial adapter variables of `kd` from one example batch (both nets in eval mode)."""
-  s_out, _ = student_fns.apply(student_variables, batch, False, rng)
-  t_out, _ = teacher_fns.apply(teacher_variables, batch, False, rng)
-  return kd.init(rng, s_out, jax.lax.stop_gradient(t_out), batch)
 
 
 def sparsekd_init(teacher_variables: Mapping[str, Any], student_variables: Mapping[str, Any],
@@ -818,50 +787,25 @@ def sparsekd_options(config: Any) -> SparseKDOptions:
   return SparseKDOptions(bool(knob(b, "sparsekd_tgi", True)), thr, iou)
 
 
-def make_baseline_distill_step(student_fns: Any, teacher_fns: Any, kd: Baseline,
-                               lr_fn: Optional[Callable] = None,
-                               label_kd_thresh: Optional[Union[float, Sequence[float]]] = None,
-                               label_kd_gt_iou: Optional[float] = None) -> Callable:
-  """step(state, teacher_variables, batch) -> (state, metrics) for a KD baseline; jit it.
+def label_kd_transform(teacher_decode: Optional[Callable],
+                       label_kd_thresh: Optional[Union[float, Sequence[float]]] = None,
+                       label_kd_gt_iou: Optional[float] = None) -> Optional[Callable]:
+  """SparseKD label KD as a `KDMethod.batch_transform` (None when `label_kd_thresh` is None): the
+  student's detection targets also contain the teacher's confident decoded boxes
+  (`merge_teacher_labels`, skipping those over `label_kd_gt_iou` BEV IoU with a same-class GT); the
+  KD masks keep the real GT. Metric `kd_label_boxes` = teacher boxes added to the batch."""
+  if label_kd_thresh is None:
+    return None
+  if teacher_decode is None:
+    raise ValueError("SparseKD label KD needs the teacher's decode")
 
-  state.params = {"detector": student params, "kd": adapter variables}. The teacher runs in eval
-  mode under stop_gradient; total = kd.det_loss_weight * L_det + L_kd. With `label_kd_thresh`
-  (SparseKD label KD, a score threshold or one per class) the student's detection targets also
-  contain the teacher's confident decoded boxes (`merge_teacher_labels`, skipping those over
-  `label_kd_gt_iou` BEV IoU with a same-class GT); the KD masks use the real GT. Metric
-  `kd_label_boxes` = teacher boxes added to the batch.
-  """
-  import optax  # local: keeps the loss functions above free of training imports
-
-  def step(state, teacher_variables, batch):
-    rng, step_rng = jax.random.split(state.rng)
-    t_out, _ = teacher_fns.apply(teacher_variables, batch, False, step_rng)
-    t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
+  def transform(batch: Mapping[str, Array], teacher_out: DetectorOutput):
+    dets = teacher_decode(teacher_out)
+    boxes, labels, mask = merge_teacher_labels(batch["gt_boxes"], batch["gt_labels"], batch["gt_mask"],
+                                               dets.boxes, dets.scores, dets.labels, dets.mask,
+                                               label_kd_thresh, label_kd_gt_iou)
     s_batch = dict(batch)
-    if label_kd_thresh is not None:
-      dets = teacher_fns.decode(t_out)
-      boxes, labels, mask = merge_teacher_labels(batch["gt_boxes"], batch["gt_labels"], batch["gt_mask"],
-                                                 dets.boxes, dets.scores, dets.labels, dets.mask,
-                                                 label_kd_thresh, label_kd_gt_iou)
-      s_batch.update(gt_boxes=boxes, gt_labels=labels, gt_mask=mask)
+    s_batch.update(gt_boxes=boxes, gt_labels=labels, gt_mask=mask)
+    return s_batch, {"kd_label_boxes": jnp.sum(mask) - jnp.sum(batch["gt_mask"])}
 
-    def loss_of(params):
-      s_out, bs = student_fns.apply({"params": params["detector"], "batch_stats": state.batch_stats},
-                                    s_batch, True, step_rng)
-      l_gt, gt_metrics = student_fns.loss(s_out, s_batch)
-      l_kd, kd_metrics = kd.loss(params["kd"], s_out, t_out, batch)
-      return kd.det_loss_weight * l_gt + l_kd, (gt_metrics, kd_metrics, l_gt, l_kd, bs)
-
-    (loss, (gt_m, kd_m, l_gt, l_kd, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
-    new = state.apply_gradients_if_finite(grads, loss, bs, rng)
-    metrics = dict(gt_m)
-    metrics.update(kd_m)
-    metrics.update(loss=loss, loss_gt=l_gt, loss_kd=l_kd, grad_norm=optax.tree.norm(grads),
-                   nonfinite_in_row=new.nonfinite_in_row, nonfinite_total=new.nonfinite_total)
-    if label_kd_thresh is not None:
-      metrics["kd_label_boxes"] = jnp.sum(s_batch["gt_mask"]) - jnp.sum(batch["gt_mask"])
-    if lr_fn is not None:
-      metrics["lr"] = lr_fn(state.step)
-    return new, metrics
-
-  return step
+  return transform

@@ -232,15 +232,28 @@ def query_kd(teacher_logits: jax.Array, teacher_codes: jax.Array, student_logits
           "num_matched": jnp.sum(matched.astype(jnp.int32))}
 
 
+def bev_cell_size(pc_range: Sequence[float], height: int, width: int) -> Tuple[float, float]:
+  """Metric size (cell_x, cell_y) of one cell of a (H, W) BEV map covering `pc_range`."""
+  if len(pc_range) != 6:
+    raise ValueError(f"point_cloud_range must have 6 values, got {len(pc_range)}")
+  return ((pc_range[3] - pc_range[0]) / width, (pc_range[4] - pc_range[1]) / height)
+
+
 def gt_centre_cells(gt_boxes: jax.Array, gt_mask: jax.Array, height: int, width: int,
-                    point_cloud_range: Sequence[float], voxel_size: Sequence[float], stride: float
-                    ) -> Tuple[jax.Array, jax.Array]:
-  """Flat BEV cell y * W + x of each GT centre (B, M) int32 and its validity (GT mask and inside the grid)."""
-  sx, sy = float(voxel_size[0]) * stride, float(voxel_size[1]) * stride
-  ix = jnp.floor((gt_boxes[..., 0] - point_cloud_range[0]) / sx).astype(jnp.int32)
-  iy = jnp.floor((gt_boxes[..., 1] - point_cloud_range[1]) / sy).astype(jnp.int32)
-  ok = gt_mask & (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
-  return jnp.where(ok, iy * width + ix, 0), ok
+                    pc_range: Sequence[float]) -> Tuple[jax.Array, jax.Array, jax.Array]:
+  """Integer BEV cell of every GT centre on a (H, W) map covering `pc_range`.
+
+  Args:
+    gt_boxes: (B, M, >=2) metric boxes. gt_mask: (B, M) bool.
+  Returns:
+    (cx (B, M) int32, cy (B, M) int32, valid (B, M) bool): valid = real box whose centre lies on
+    the map (invalid cells are 0). The flat index of a valid centre is cy * W + cx.
+  """
+  cell_x, cell_y = bev_cell_size(pc_range, height, width)
+  cx = jnp.floor((gt_boxes[..., 0] - pc_range[0]) / cell_x).astype(jnp.int32)
+  cy = jnp.floor((gt_boxes[..., 1] - pc_range[1]) / cell_y).astype(jnp.int32)
+  valid = gt_mask & (cx >= 0) & (cx < width) & (cy >= 0) & (cy < height)
+  return jnp.where(valid, cx, 0), jnp.where(valid, cy, 0), valid
 
 
 def center_kd(teacher_heatmap: jax.Array, teacher_dense: jax.Array, student_heatmap: jax.Array,

@@ -1,9 +1,10 @@
-"""The jitted Mamba adaptive distillation step: L = L_gt + alpha * L_KD^Mamba + beta * L_KD^head.
+"""The paper's Mamba adaptive distillation: L = L_gt + alpha * L_KD^Mamba + beta * L_KD^head.
 
-The teacher runs in **eval mode** (`train=False`: BatchNorm running statistics, no drop-path) on the same
-batch, and its outputs are wrapped in `stop_gradient`; its variables are an argument of the step, never
-updated. The student runs in train mode; the projector phi's parameters are part of the student train
-state (`state.params = {"detector": ..., "projector": ...}`), so one optimizer updates both.
+`paper_method` is this loss as a `train.step.KDMethod` (registry name "ours"); `train.step.make_step`
+turns it into the jitted step. The teacher runs in **eval mode** (`train=False`: BatchNorm running
+statistics, no drop-path) on the same batch and its outputs are wrapped in `stop_gradient`. The
+student runs in train mode; the projector phi's parameters are part of the student train state
+(`state.params = {"detector": ..., "projector": ...}`), so one optimizer updates both.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 
 from mambakd_jax.distill import losses as kdl
 from mambakd_jax.models.outputs import DetectorOutput, select_level
-from mambakd_jax.train.state import TrainState, global_norm
+from mambakd_jax.train.step import KDMethod
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,8 +96,8 @@ def kd_losses(spec: DistillSpec, projector, projector_params, teacher_out: Detec
   if spec.head_type == "center" and getattr(th, "dense_boxes", None) is not None:
     # CenterHead: class and regression maps compared at the GT-centre cells.
     _, h, w, _ = th.heatmap.shape
-    cells, valid = kdl.gt_centre_cells(batch["gt_boxes"], batch["gt_mask"], h, w, spec.point_cloud_range,
-                                       spec.voxel_size, spec.head_stride)
+    cx, cy, valid = kdl.gt_centre_cells(batch["gt_boxes"], batch["gt_mask"], h, w, spec.point_cloud_range)
+    cells = cy * w + cx
     q = kdl.center_kd(th.heatmap, th.dense_boxes, sh.heatmap, sh.dense_boxes, cells, valid)
   else:
     # TransFusion: each student proposal vs the teacher proposal of highest BEV IoU.
@@ -110,79 +111,33 @@ def kd_losses(spec: DistillSpec, projector, projector_params, teacher_out: Detec
           "kd_num_matched": q["num_matched"], "kd_head": head}
 
 
-def init_projector(projector, student_apply: Callable, student_variables, batch, rng: jax.Array,
-                   feature_source: str = "final") -> Any:
-  """Initial projector params, from the student's voxel set on an example batch."""
-  out, _ = student_apply(student_variables, batch, False, rng)
-  return projector.init({"params": rng, "dropout": rng}, select_level(out, feature_source), False)["params"]
-
-
-def teacher_forward(teacher_fns) -> Callable:
-  """teacher_forward(teacher_variables, batch) -> the frozen teacher's DetectorOutput (eval mode,
-  gradients stopped). Jit it on its own: the KD step then compiles only the student's side."""
-
-  def fwd(teacher_variables, batch: Dict[str, jax.Array]) -> DetectorOutput:
-    t_out, _ = teacher_fns.apply(teacher_variables, batch, False, None)
-    return jax.tree.map(jax.lax.stop_gradient, t_out)
-
-  return fwd
-
-
-def make_distill_step_on_outputs(student_fns, projector, spec: DistillSpec,
-                                 lr_fn: Optional[Callable] = None,
-                                 teacher_decode: Optional[Callable] = None) -> Callable:
-  """step(student_state, teacher_out, batch) -> (student_state, metrics), with `teacher_out` from
-  `teacher_forward` on the same batch; jit it. `teacher_decode` (the teacher's `ModelFns.decode`)
-  is needed when spec.box_source is "teacher" or "union"."""
+def paper_method(projector, spec: DistillSpec, teacher_decode: Optional[Callable] = None) -> KDMethod:
+  """The paper's KD as a `KDMethod`: L_KD = alpha * L_KD^Mamba + beta * L_KD^head, the projector phi's
+  params under state.params["projector"]. `teacher_decode` (the teacher's `ModelFns.decode`) is needed
+  when spec.box_source is "teacher" or "union"."""
   if spec.box_source not in BOX_SOURCES:
     raise ValueError(f"distill.box_source must be one of {BOX_SOURCES}, got {spec.box_source!r}")
   if spec.box_source != "gt" and teacher_decode is None:
     raise ValueError(f"distill.box_source={spec.box_source!r} needs teacher_decode")
 
-  def step(state: TrainState, t_out: DetectorOutput, batch: Dict[str, jax.Array]):
-    rng, step_rng = jax.random.split(state.rng)
-    t_out = jax.tree.map(jax.lax.stop_gradient, t_out)
-    t_dets = teacher_decode(t_out) if spec.box_source != "gt" else None
-    p_rng = jax.random.fold_in(step_rng, 101)
+  def init(rng, student_out: DetectorOutput, teacher_out: DetectorOutput, batch) -> Any:
+    vox = select_level(student_out, spec.feature_source)
+    return projector.init({"params": rng, "dropout": rng}, vox, False)["params"]
 
-    def loss_of(params):
-      s_out, bs = student_fns.apply({"params": params["detector"], "batch_stats": state.batch_stats}, batch,
-                                    True, step_rng)
-      l_gt, gt_metrics = student_fns.loss(s_out, batch)
-      kd = kd_losses(spec, projector, params["projector"], t_out, s_out, batch, True, p_rng, t_dets)
-      total = l_gt + spec.alpha * kd["kd_feat"] + spec.beta * kd["kd_head"]
-      return total, (gt_metrics, kd, l_gt, bs)
+  def loss(params, student_out: DetectorOutput, teacher_out: DetectorOutput, batch, rng=None):
+    t_dets = teacher_decode(teacher_out) if spec.box_source != "gt" else None
+    kd = kd_losses(spec, projector, params, teacher_out, student_out, batch, True, rng, t_dets)
+    return spec.alpha * kd["kd_feat"] + spec.beta * kd["kd_head"], kd
 
-    (loss, (gt_metrics, kd, l_gt, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
-    new = state.apply_gradients_if_finite(grads, loss, bs, rng)
-    metrics = dict(gt_metrics)
-    metrics.update(kd)
-    metrics.update(loss=loss, loss_gt=l_gt, grad_norm=global_norm(grads),
-                   grad_norm_projector=global_norm(grads["projector"]),
-                   nonfinite_in_row=new.nonfinite_in_row, nonfinite_total=new.nonfinite_total)
-    if lr_fn is not None:
-      metrics["lr"] = lr_fn(state.step)
-    return new, metrics
-
-  return step
+  return KDMethod(name="ours", param_key="projector", init=init, loss=loss)
 
 
-def make_distill_step(student_fns, teacher_fns, projector, spec: DistillSpec,
-                      lr_fn: Optional[Callable] = None) -> Callable:
-  """distill_step(student_state, teacher_variables, batch) -> (student_state, metrics): the teacher
-  forward and the student step in one function (one executable when jitted). The training
-  pipeline jits the two halves separately (`teacher_forward`, `make_distill_step_on_outputs`)."""
-  fwd = teacher_forward(teacher_fns)
-  on_outputs = make_distill_step_on_outputs(student_fns, projector, spec, lr_fn,
-                                            teacher_fns.decode if spec.box_source != "gt" else None)
-
-  def distill_step(state: TrainState, teacher_variables, batch: Dict[str, jax.Array]):
-    return on_outputs(state, fwd(teacher_variables, batch), batch)
-
-  return distill_step
-
-
-def distill_step(student_state: TrainState, teacher_variables, batch, *, student_fns, teacher_fns, projector,
-                 spec: DistillSpec):
-  """Un-jitted functional form (the contract's name); prefer `jax.jit(make_distill_step(...))`."""
-  return make_distill_step(student_fns, teacher_fns, projector, spec)(student_state, teacher_variables, batch)
+def build(config, teacher_fns, teacher_out_shape) -> KDMethod:
+  """`paper_method` configured by `config.distill` / `config.model`; the projector's output width is
+  the teacher's at the distilled level (`teacher_out_shape`: the teacher's outputs, e.g. from
+  `jax.eval_shape`)."""
+  from mambakd_jax.distill import projectors
+  spec = DistillSpec.from_config(config)
+  width = select_level(teacher_out_shape, spec.feature_source).num_channels
+  proj = projectors.make_projector(str(config.distill.projector), width, config.model, spec.feature_source)
+  return paper_method(proj, spec, teacher_fns.decode if spec.box_source != "gt" else None)

@@ -20,7 +20,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mambakd_jax.data.batch import BATCH_KEYS
 from mambakd_jax.models.backbone2d import BaseBEVResBackbone
 from mambakd_jax.models.backbone3d import MambaBackbone3D
 from mambakd_jax.models.heads import build_head
@@ -29,6 +28,7 @@ from mambakd_jax.models.initialize import fast_init
 from mambakd_jax.models.outputs import DetectorOutput
 from mambakd_jax.models.sparse_conv_encoder import SparseConvEncoder
 from mambakd_jax.models.vfe import DynamicVoxelVFE
+from mambakd_jax.ops.batch_spec import BATCH_KEYS
 from mambakd_jax.ops.bev import height_compress
 
 __all__ = ["Detector", "build_detector", "init_detector", "detector_loss", "detector_decode",

@@ -16,7 +16,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mambakd_jax.data.voxelize import spatial_shape as _spatial_shape
+from mambakd_jax.ops.grid import spatial_shape as _spatial_shape
 from mambakd_jax.ops.voxels import SparseVoxels
 
 

@@ -1,8 +1,9 @@
-"""The jitted train step and the resumable training loop (shared by plain training and distillation).
+"""The resumable training loop and the detector's `ModelFns` (the step itself: `train/step.py`).
 
-Determinism / resume: the batch of global step `s` is a pure function of (data seed, s): the epoch's
-sample order is `np.random.default_rng([seed, epoch]).permutation(n)` and augmentation draws from
-`np.random.default_rng([seed, epoch, s])`. The data-iterator position saved in each checkpoint is
+Determinism / resume: the batch of global step `s` is a pure function of the seeds and `s`: the
+epoch's sample order is `np.random.default_rng([train.seed, epoch]).permutation(n)` (`StepSampler`)
+and data/pipeline.py augments sample i of epoch e with `np.random.default_rng([data.seed, e, i])`.
+The data-iterator position saved in each checkpoint is
 therefore the next step index (plus the seed and epoch length, which are checked on restore). The model
 RNG lives in the train state and is split once per step. A run killed at any point and resumed ends
 with the same parameters as an uninterrupted one.
@@ -38,9 +39,10 @@ from mambakd_jax.train import logging as tlog
 from mambakd_jax.train import sharding
 from mambakd_jax.train.checkpoint import Checkpointer
 from mambakd_jax.train.optim import make_optimizer, onecycle_lr
-from mambakd_jax.train.state import TrainState, global_norm
+from mambakd_jax.train.state import TrainState
 
-RNG_NAMES = ("dropout", "drop_path")
+# The flax rng streams of a train-mode forward (DropPath and dropout both draw from "dropout").
+RNG_NAMES = ("dropout",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,9 +74,25 @@ def flax_apply(module) -> Callable:
   return apply
 
 
+_FNS_CACHE: Dict[str, ModelFns] = {}
+
+
 def detector_fns(config) -> ModelFns:
   """ModelFns of the configured detector (mambakd_jax.models.detector), in the compute dtype of
-  `config.train.compute_dtype` (`mixed_precision`)."""
+  `config.train.compute_dtype` (`mixed_precision`); one instance per distinct config."""
+  key = config.to_json_best_effort(sort_keys=True) if hasattr(config, "to_json_best_effort") else None
+  if key is not None and key in _FNS_CACHE:
+    return _FNS_CACHE[key]
+  if key is None:
+    return _build_detector_fns(config)
+  fns = _build_detector_fns(config.copy_and_resolve_references())   # later edits of `config` don't leak in
+  if len(_FNS_CACHE) >= 16:
+    _FNS_CACHE.pop(next(iter(_FNS_CACHE)))
+  _FNS_CACHE[key] = fns
+  return fns
+
+
+def _build_detector_fns(config) -> ModelFns:
   from mambakd_jax.models import detector as det
   model = det.Detector(config)
   fns = ModelFns(
@@ -138,34 +156,16 @@ def total_train_steps(train_config, steps_per_epoch: int) -> int:
   return steps if steps > 0 else int(train_config.epochs) * steps_per_epoch
 
 
-def make_train_step(fns: ModelFns, lr_fn: Optional[Callable] = None) -> Callable:
-  """train_step(state, batch) -> (state, metrics) for one detector (teacher, or student without KD)."""
-
-  def train_step(state: TrainState, batch: Dict[str, jax.Array]):
-    rng, step_rng = jax.random.split(state.rng)
-
-    def loss_of(params):
-      out, bs = fns.apply({"params": params, "batch_stats": state.batch_stats}, batch, True, step_rng)
-      loss, metrics = fns.loss(out, batch)
-      return loss, (metrics, bs)
-
-    (loss, (metrics, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
-    new = state.apply_gradients_if_finite(grads, loss, bs, rng)
-    metrics = dict(metrics)
-    metrics.update(loss=loss, grad_norm=global_norm(grads), nonfinite_in_row=new.nonfinite_in_row,
-                   nonfinite_total=new.nonfinite_total)
-    if lr_fn is not None:
-      metrics["lr"] = lr_fn(state.step)
-    return new, metrics
-
-  return train_step
-
-
 class StepSampler:
-  """Deterministic, resumable batches: `batch(step)` depends only on (seed, step).
+  """Deterministic, resumable batches: the one training order.
 
-  Wraps a dataset with `__len__` and `get_batch(indices, epoch, rng) -> batch dict` (data/pipeline.py).
-  drop_remainder semantics: steps_per_epoch = len // batch_size.
+  Epoch e's order is `default_rng([seed, e]).permutation(len(dataset))` (`np.arange` when
+  shuffle=False); step s takes positions [pos * batch_size, (pos + 1) * batch_size) of epoch
+  s // steps_per_epoch, with steps_per_epoch = len // batch_size (the remainder is dropped).
+  Wraps a dataset with `__len__` and `get_batch(indices, epoch, rng) -> batch dict`. `batch(step)`
+  depends only on (seed, step) and the dataset: data/pipeline.py's Dataset augments sample i of
+  epoch e with `default_rng([config.data.seed, e, i])` and draws nothing from the per-step `rng`
+  (stand-in datasets may use it).
 
   Several processes: `rows` = [start, stop) of each global batch that this process loads (run_loop
   sets it from the mesh). `share(step)` loads only those samples; `finish` turns the share into the
