@@ -352,6 +352,48 @@ class LoopResult:
   last_metrics: Dict[str, float]
 
 
+def _restore_or_init(ckpt: Checkpointer, state: Optional[TrainState], make_state: Optional[Callable], mesh,
+                     sampler: StepSampler, total_steps: int, signature, desc: str, allow_changed_run: bool
+                     ) -> Tuple[TrainState, Optional[int], List[Dict[str, float]]]:
+  """(state, resumed step or None, validation history): the newest good checkpoint of `ckpt` (its
+  run checked against `signature`, the sampler set to its position), else the initial state."""
+
+  def check_same_run(step: int, meta: Mapping[str, Any]) -> None:
+    diffs = run_changes(meta, total_steps, signature)
+    if not diffs:
+      return
+    what = (f"{desc}: the checkpoints in {ckpt.directory} (step {step}) come from a run with other "
+            f"settings: {'; '.join(diffs)}")
+    if not allow_changed_run:
+      ckpt.close()
+      raise RunChangedError(f"{what}. Use another --workdir, or pass --allow_changed_run to continue "
+                            "with the new settings")
+    warnings.warn(f"{what}; continuing with the new settings (allow_changed_run)", RuntimeWarning)
+
+  restored = peek = None
+  if ckpt.all_steps():
+    peek = ckpt.newest_meta()
+    if peek is not None:
+      check_same_run(*peek)
+    if state is not None:
+      template = state
+    else:   # restore straight into this run's replicated sharding, whatever wrote the checkpoint
+      rep = sharding.replicated(mesh)
+      template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+                              jax.eval_shape(make_state))
+    try:
+      restored = ckpt.restore(template)
+    except RuntimeError as e:   # every checkpoint is damaged (and moved aside): start over, loudly
+      warnings.warn(f"{e}; training {desc} from scratch")
+  if restored is None:
+    return (state if state is not None else make_state()), None, []
+  resumed, state, meta = restored
+  if peek is None or peek[0] != resumed:
+    check_same_run(resumed, meta)
+  sampler.set_state(meta["data_iter"])
+  return state, resumed, list(meta.get("history", []))
+
+
 def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn: Callable, sampler: StepSampler,
              total_steps: int, mesh=None, step_args: Sequence[Any] = (), eval_fn: Optional[Callable] = None,
              desc: str = "train", stop_after: Optional[int] = None, progress: bool = True,
@@ -383,53 +425,16 @@ def run_loop(*, workdir: str, train_config, state: Optional[TrainState], step_fn
   step_args = tuple(sharding.replicate(a, mesh) for a in step_args)
   ckpt = Checkpointer(os.path.join(workdir, "checkpoints"), every_steps=int(t.ckpt_every_steps),
                       keep=max(2, int(t.keep_checkpoints)))
-  history: List[Dict[str, float]] = []
-  resumed = None
-  restored = None
-  peek = None
   if run_config is None:
     run_config = _workdir_config(workdir)
   sections = ("model", "data", "train") + (("distill",) if desc == "distill" else ())
   signature = run_signature(run_config, sections)
   if allow_changed_run is None:
     allow_changed_run = os.environ.get(ALLOW_CHANGED_RUN_ENV, "") not in ("", "0")
-
-  def check_same_run(step: int, meta: Mapping[str, Any]) -> None:
-    diffs = run_changes(meta, total_steps, signature)
-    if not diffs:
-      return
-    what = (f"{desc}: the checkpoints in {ckpt.directory} (step {step}) come from a run with other "
-            f"settings: {'; '.join(diffs)}")
-    if not allow_changed_run:
-      ckpt.close()
-      raise RunChangedError(f"{what}. Use another --workdir, or pass --allow_changed_run to continue "
-                            "with the new settings")
-    warnings.warn(f"{what}; continuing with the new settings (allow_changed_run)", RuntimeWarning)
-
-  if ckpt.all_steps():
-    peek = ckpt.newest_meta()
-    if peek is not None:
-      check_same_run(*peek)
-    if state is not None:
-      template = state
-    else:   # restore straight into this run's replicated sharding, whatever wrote the checkpoint
-      rep = sharding.replicated(mesh)
-      template = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
-                              jax.eval_shape(make_state))
-    try:
-      restored = ckpt.restore(template)
-    except RuntimeError as e:   # every checkpoint is damaged (and moved aside): start over, loudly
-      warnings.warn(f"{e}; training {desc} from scratch")
-  if restored is not None:
-    resumed, state, meta = restored
-    if peek is None or peek[0] != resumed:
-      check_same_run(resumed, meta)
-    sampler.set_state(meta["data_iter"])
-    history = list(meta.get("history", []))
-  elif state is None:
-    state = make_state()
+  state, resumed, history = _restore_or_init(ckpt, state, make_state, mesh, sampler, total_steps, signature,
+                                             desc, allow_changed_run)
   state = sharding.replicate(state, mesh)
-  start = sampler.next_step if restored is not None else 0
+  start = sampler.next_step if resumed is not None else 0
   logger = tlog.MetricLogger(workdir)
   spe = sampler.steps_per_epoch
   num_epochs = max(1, math.ceil(total_steps / spe))
