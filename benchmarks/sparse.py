@@ -193,6 +193,199 @@ def naive_conv(feats: np.ndarray, coords: np.ndarray, kernel: np.ndarray) -> np.
   return out
 
 
+Emit = Callable[[str], None]
+
+
+def describe_machine(emit: Emit) -> None:
+  """Emits the machine / versions line."""
+  load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+  emit(f"machine: {platform.machine()} {platform.processor() or ''} | {os.cpu_count()} CPUs | "
+       f"jax {jax.__version__} on {jax.devices()[0].platform} | numpy {np.__version__} | "
+       f"load avg at start {load[0]:.1f}")
+
+
+def describe_peer(emit: Emit):
+  """Loads the spconv peer and emits what it is; returns it (or None)."""
+  peer = load_spconv()
+  if peer is not None:
+    import spconv
+    emit(f"peer: spconv {spconv.__version__} (torch {peer[0].__version__}) measured in this run; spconv 1 thread "
+         "(its CPU conv gives wrong rows with more threads, upstream #679), ours on all cores")
+  else:
+    emit("peer: spconv not installed; spconv columns are the issue's quoted figures scaled by work "
+         "(pip install torch==2.13.0 spconv==2.3.8 to measure them)")
+  return peer
+
+
+def bench_voxelize(emit: Emit, frame: np.ndarray, sweeps: np.ndarray, peer, repeats: int) -> None:
+  """Section 1: host `voxelize` (vs the naive loop and spconv) and the jitted `voxelize_jax`."""
+  emit("")
+  emit("voxelize (host numpy), range [-54,-54,-5,54,54,3], voxel [0.3,0.3,0.25], max_voxels 200000")
+  emit(f"{'input':<26}{'points':>9}{'voxels':>9}{'ours ms':>10}{'peak MiB':>10}{'naive ms':>11}"
+       f"{'naive/ours':>11}{'spconv ms':>11}{'ours/spconv':>12}")
+  for name, pts in (("nuScenes frame (1 sweep)", frame), ("10 sweeps (frame+jitter)", sweeps)):
+    res = voxelize(pts, PCR, VS, 200_000)
+    ms, mib = host_time(lambda: voxelize(pts, PCR, VS, 200_000), repeats)
+    if len(pts) < 100_000:
+      t = time.perf_counter()
+      nv = naive_voxelize(pts)
+      naive_ms = (time.perf_counter() - t) * 1e3
+      assert nv == int(res.mask.sum()), (nv, int(res.mask.sum()))
+      naive_s, ratio_s = f"{naive_ms:11.0f}", f"{naive_ms / ms:11.1f}"
+    else:
+      naive_s, ratio_s = f"{'-':>11}", f"{'-':>11}"
+    if peer is not None:
+      spc = spconv_voxelize_ms(peer, pts, repeats, threads=1)
+    else:
+      spc = 12.0 * len(pts) / 300_000  # the issue's spconv figure, scaled linearly in points
+    emit(f"{name:<26}{len(pts):9d}{int(res.mask.sum()):9d}{ms:10.1f}{mib:10.1f}{naive_s}{ratio_s}"
+         f"{spc:11.1f}{ms / spc:12.2f}")
+
+  vj = lambda p: voxelize_jax(p, None, tuple(PCR), tuple(VS), 200_000)
+  for name, pts in (("voxelize_jax (jit), 1 sweep", frame), ("voxelize_jax (jit), 10 sw.", sweeps)):
+    ms, mib = jit_time(vj, (jnp.asarray(pts),), repeats)
+    emit(f"{name:<26}{len(pts):9d}{'':9}{ms:10.1f}{mib:10.1f}   (XLA estimate)")
+
+
+def first_voxels(sweeps: np.ndarray, n: int):
+  """The first `n` voxels of the cloud: ((n, 4) batch-zyx coords, (n,) mask)."""
+  with warnings.catch_warnings():  # capacity n is meant to cut the voxel set here
+    warnings.simplefilter("ignore")
+    res = voxelize(sweeps, PCR, VS, n)
+  return np.concatenate([np.zeros((n, 1), np.int32), res.coords], axis=1), res.mask
+
+
+def bench_subm_conv(emit: Emit, sweeps: np.ndarray, peer, repeats: int, rng: np.random.Generator) -> None:
+  """Section 2: `subm_conv3d` gather vs pairs (fwd, fwd+bwd) at 20k / 30k voxels, vs numpy and spconv."""
+  emit("")
+  emit("subm_conv3d 3x3x3 (jit, float32) in a 32x360x360 grid; voxels = first N of the 10-sweep cloud")
+  emit("  gather = old path (all 27 offsets, one GEMM); pairs = compacted rulebook (CPU default);")
+  emit("  fwd / f+b = forward / forward+backward with the neighbour table cached; +table = forward")
+  emit("  with the table built inside (auto path); speedup = gather / pairs")
+  emit(f"{'N':>7}{'C':>5}{'nbr/vox':>8}{'table':>7}{'+table':>8}{'gather fwd':>11}{'pairs fwd':>10}"
+       f"{'speedup':>8}{'gather f+b':>11}{'pairs f+b':>10}{'speedup':>8}{'MiB g/p':>10}{'naive np':>9}"
+       f"{'spconv':>7}{'pairs/spconv':>13}{'max|err| g/p':>18}{'spc +rule':>10}{'spc 2thr':>9}{'p/spc2':>9}"
+       f"{'spc f+b':>8}")
+  for n in (20_000, 30_000):
+    coords, mask = first_voxels(sweeps, n)
+    cj, mj = jnp.asarray(coords), jnp.asarray(mask)
+    tab_ms, _ = jit_time(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1), (cj, mj), repeats)
+    nbr = jax.jit(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1))(cj, mj)
+    per_vox = float(np.mean(np.sum(np.asarray(nbr) >= 0, axis=1)[mask]))
+    for c in (64, 128):
+      feats = rng.normal(size=(n, c)).astype(np.float32)
+      kernel = (rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32)
+      fj, kj = jnp.asarray(feats), jnp.asarray(kernel)
+      full_ms, _ = jit_time(lambda f, k, cc, m: sparse.subm_conv3d(f, cc, m, k, SHAPE, 1), (fj, kj, cj, mj),
+                            repeats)
+
+      def conv(impl):
+        return lambda f, k, nb: sparse.subm_conv3d(f, cj, mj, k, SHAPE, 1, neighbors=nb, impl=impl)
+
+      def grad(impl):
+        return jax.grad(lambda f, k, nb: jnp.sum(conv(impl)(f, k, nb) ** 2), argnums=(0, 1))
+
+      (g_f, p_f, g_b, p_b), mibs = jit_times([conv("gather"), conv("pairs"), grad("gather"), grad("pairs")],
+                                              (fj, kj, nbr), repeats)
+      t = time.perf_counter()
+      ref = naive_conv(feats, coords[mask], kernel)
+      naive_ms = (time.perf_counter() - t) * 1e3
+      errs = [float(np.max(np.abs(np.asarray(conv(i)(fj, kj, nbr))[mask] - ref))) for i in ("gather", "pairs")]
+      if peer is not None:
+        spc_rule, spc, spc_fb = spconv_conv_ms(peer, feats[mask], coords[mask], repeats, threads=1)
+        spc2 = spconv_conv_ms(peer, feats[mask], coords[mask], repeats, threads=2)[1]
+        extra = f"{spc_rule:10.1f}{spc2:9.1f}{p_f / spc2:9.2f}{spc_fb:8.1f}"
+      else:
+        spc = 15.0 * (n / 20_000) * (c / 64) ** 2  # cached spconv, scaled by work
+        extra = ""
+      emit(f"{n:7d}{c:5d}{per_vox:8.1f}{tab_ms:7.1f}{full_ms:8.1f}{g_f:11.1f}{p_f:10.1f}{g_f / p_f:8.2f}"
+           f"{g_b:11.1f}{p_b:10.1f}{g_b / p_b:8.2f}{f'{mibs[0]:.0f}/{mibs[1]:.0f}':>10}{naive_ms:9.0f}"
+           f"{spc:7.1f}{p_f / spc:13.2f}{f'{errs[0]:.1e}/{errs[1]:.1e}':>18}{extra}")
+  emit("")
+
+
+def bench_conv_rule_checks(emit: Emit, sweeps: np.ndarray, repeats: int, rng: np.random.Generator) -> None:
+  """The evidence for `subm_conv3d`'s "auto" rule: small N and a solid block, gather vs pairs."""
+  emit("subm_conv3d rule checks (cached table, fwd / f+b ms, gather vs pairs at the default tile rows)")
+  emit(f"{'set':<22}{'N':>7}{'C':>5}{'nbr/vox':>8}{'gather fwd':>11}{'pairs fwd':>10}{'gather f+b':>11}"
+       f"{'pairs f+b':>10}")
+  cases = []
+  for n in (256, 1024, 4096):
+    coords, mask = first_voxels(sweeps, n)
+    cases.append((f"nuScenes first {n}", coords, mask, SHAPE))
+  s3 = 27  # a solid 27^3 block: every neighbour present (worst case for the rulebook)
+  g = np.stack(np.meshgrid(*[np.arange(s3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+  cases.append(("solid 27^3 block", np.concatenate([np.zeros((len(g), 1), int), g], 1).astype(np.int32),
+                np.ones(len(g), bool), (s3, s3, s3)))
+  for name, coords, mask, shape in cases:
+    cj, mj = jnp.asarray(coords), jnp.asarray(mask)
+    nbr = jax.jit(lambda c, m, shape=shape: sparse.neighbor_table(c, m, shape, 1))(cj, mj)
+    per_vox = float(np.mean(np.sum(np.asarray(nbr) >= 0, axis=1)[mask]))
+    for c in (16, 64):
+      fj = jnp.asarray(rng.normal(size=(len(mask), c)).astype(np.float32))
+      kj = jnp.asarray((rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32))
+
+      def conv(impl, cj=cj, mj=mj, shape=shape):
+        return lambda f, k, nb: sparse.subm_conv3d(f, cj, mj, k, shape, 1, neighbors=nb, impl=impl)
+
+      fns = [conv("gather"), conv("pairs")]
+      fns += [jax.grad(lambda f, k, nb, fn=fn: jnp.sum(fn(f, k, nb) ** 2), argnums=(0, 1)) for fn in fns]
+      (a, b, cc, d), _ = jit_times(fns, (fj, kj, nbr), repeats)
+      emit(f"{name:<22}{len(mask):7d}{c:5d}{per_vox:8.1f}{a:11.1f}{b:10.1f}{cc:11.1f}{d:10.1f}")
+  emit("")
+
+
+def bench_pair_tile_rows(emit: Emit, sweeps: np.ndarray, repeats: int, rng: np.random.Generator) -> None:
+  """The evidence for `pair_tile_rows`: the pairs path at tile sizes 256..2048, C = 16, 64, 128."""
+  emit("pair tile rows T (20000 voxels, cached table): pairs fwd / f+b ms; default = pair_tile_rows(N, C, C)")
+  coords, mask = first_voxels(sweeps, 20_000)
+  cj, mj = jnp.asarray(coords), jnp.asarray(mask)
+  nbr = jax.jit(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1))(cj, mj)
+  tiles = (256, 512, 1024, 2048)
+  emit(f"{'C':>5}{'default':>9}" + "".join(f"{f'T={t}':>16}" for t in tiles))
+  for c in (16, 64, 128):
+    fj = jnp.asarray(rng.normal(size=(20_000, c)).astype(np.float32))
+    kj = jnp.asarray((rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32))
+    fns = []
+    for t in tiles:
+      fw = lambda f, k, nb, t=t: sparse.subm_conv3d(f, cj, mj, k, SHAPE, 1, neighbors=nb, impl="pairs", tile_rows=t)
+      fns += [fw, jax.grad(lambda f, k, nb, fw=fw: jnp.sum(fw(f, k, nb) ** 2), argnums=(0, 1))]
+    ms, _ = jit_times(fns, (fj, kj, nbr), repeats)
+    emit(f"{c:5d}{sparse.pair_tile_rows(20_000, c, c):9d}"
+         + "".join(f"{f'{ms[2 * i]:.0f} / {ms[2 * i + 1]:.0f}':>16}" for i in range(len(tiles))))
+  emit("")
+
+
+def bench_window_grouping(emit: Emit, sweeps: np.ndarray, repeats: int, rng: np.random.Generator) -> None:
+  """Section 3: one LION window-grouping pass over the whole 10-sweep voxel set."""
+  emit("LION window grouping (jit): window_sort_order + make_groups + gather + scatter, C=128, one direction")
+  emit(f"{'N':>7}{'window (x,y,z)':>16}{'G':>6}{'groups':>8}{'ms':>9}{'peak MiB':>10}")
+  res = voxelize(sweeps, PCR, VS, 200_000)
+  n = int(res.mask.sum())
+  coords = jnp.asarray(np.concatenate([np.zeros((len(res.mask), 1), np.int32), res.coords], axis=1))
+  mask = jnp.asarray(res.mask)
+  feats = jnp.asarray(rng.normal(size=(len(res.mask), 128)).astype(np.float32))
+  for win, g in (((13, 13, 32), 4096), ((13, 13, 8), 1024)):
+    def one_pass(f, c, m, win=win, g=g):
+      return window.lion_layer_apply(f, c, m, SHAPE, 1, win, g, "x", True, lambda x, mk: x * 2.0)
+    ms, mib = jit_time(one_pass, (feats, coords, mask), repeats)
+    ng = window.default_num_groups(len(res.mask), g, 1)
+    emit(f"{n:7d}{str(win):>16}{g:6d}{ng:8d}{ms:9.1f}{mib:10.0f}")
+  emit("")
+
+
+def describe_peer_columns(emit: Emit, peer) -> None:
+  """What the spconv columns are: quoted figures scaled by work, or measured in this process."""
+  if peer is None:
+    emit("spconv columns: the issue's spconv 2.3.8 CPU figures (PointToVoxel 12 ms / 300k points; SubMConv3d "
+         "C=64, 20k voxels ~15 ms cached), scaled linearly in points, voxels and C^2; not re-measured here.")
+  else:
+    emit("spconv columns: measured above in this process (1 thread; voxelize keeps 10 points per voxel; "
+         "spconv = forward with the rulebook cached, spc +rule = built each call, spc 2thr = cached\n"
+         "with 2 threads (fast but its rows can be wrong, #679), spc f+b = forward + backward: nan, spconv's CPU build\n"
+         "has no backward (indice_conv_backward asks for a CUDA stream).")
+
+
 def main() -> None:
   ap = argparse.ArgumentParser()
   ap.add_argument("--repeats", type=int, default=5)
@@ -206,171 +399,18 @@ def main() -> None:
     rows.append(line)
 
   t_start = time.perf_counter()
-  load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-  emit(f"machine: {platform.machine()} {platform.processor() or ''} | {os.cpu_count()} CPUs | "
-       f"jax {jax.__version__} on {jax.devices()[0].platform} | numpy {np.__version__} | "
-       f"load avg at start {load[0]:.1f}")
+  describe_machine(emit)
   frame = load_frame()
   sweeps = jittered_sweeps(frame, 10)  # frame + 9 copies, 0.3 m jitter, 0.05 s apart
-  peer = load_spconv()
-  if peer is not None:
-    import spconv
-    emit(f"peer: spconv {spconv.__version__} (torch {peer[0].__version__}) measured in this run; spconv 1 thread "
-         "(its CPU conv gives wrong rows with more threads, upstream #679), ours on all cores")
-  else:
-    emit("peer: spconv not installed; spconv columns are the issue's quoted figures scaled by work "
-         "(pip install torch==2.13.0 spconv==2.3.8 to measure them)")
-
-  emit("")
-  emit("voxelize (host numpy), range [-54,-54,-5,54,54,3], voxel [0.3,0.3,0.25], max_voxels 200000")
-  emit(f"{'input':<26}{'points':>9}{'voxels':>9}{'ours ms':>10}{'peak MiB':>10}{'naive ms':>11}"
-       f"{'naive/ours':>11}{'spconv ms':>11}{'ours/spconv':>12}")
-  for name, pts in (("nuScenes frame (1 sweep)", frame), ("10 sweeps (frame+jitter)", sweeps)):
-    res = voxelize(pts, PCR, VS, 200_000)
-    ms, mib = host_time(lambda: voxelize(pts, PCR, VS, 200_000), args.repeats)
-    if len(pts) < 100_000:
-      t = time.perf_counter()
-      nv = naive_voxelize(pts)
-      naive_ms = (time.perf_counter() - t) * 1e3
-      assert nv == int(res.mask.sum()), (nv, int(res.mask.sum()))
-      naive_s, ratio_s = f"{naive_ms:11.0f}", f"{naive_ms / ms:11.1f}"
-    else:
-      naive_s, ratio_s = f"{'-':>11}", f"{'-':>11}"
-    if peer is not None:
-      spc = spconv_voxelize_ms(peer, pts, args.repeats, threads=1)
-    else:
-      spc = 12.0 * len(pts) / 300_000  # the issue's spconv figure, scaled linearly in points
-    emit(f"{name:<26}{len(pts):9d}{int(res.mask.sum()):9d}{ms:10.1f}{mib:10.1f}{naive_s}{ratio_s}"
-         f"{spc:11.1f}{ms / spc:12.2f}")
-
-  vj = lambda p: voxelize_jax(p, None, tuple(PCR), tuple(VS), 200_000)
-  for name, pts in (("voxelize_jax (jit), 1 sweep", frame), ("voxelize_jax (jit), 10 sw.", sweeps)):
-    ms, mib = jit_time(vj, (jnp.asarray(pts),), args.repeats)
-    emit(f"{name:<26}{len(pts):9d}{'':9}{ms:10.1f}{mib:10.1f}   (XLA estimate)")
-
-  emit("")
-  emit("subm_conv3d 3x3x3 (jit, float32) in a 32x360x360 grid; voxels = first N of the 10-sweep cloud")
-  emit("  gather = old path (all 27 offsets, one GEMM); pairs = compacted rulebook (CPU default);")
-  emit("  fwd / f+b = forward / forward+backward with the neighbour table cached; +table = forward")
-  emit("  with the table built inside (auto path); speedup = gather / pairs")
-  emit(f"{'N':>7}{'C':>5}{'nbr/vox':>8}{'table':>7}{'+table':>8}{'gather fwd':>11}{'pairs fwd':>10}"
-       f"{'speedup':>8}{'gather f+b':>11}{'pairs f+b':>10}{'speedup':>8}{'MiB g/p':>10}{'naive np':>9}"
-       f"{'spconv':>7}{'pairs/spconv':>13}{'max|err| g/p':>18}{'spc +rule':>10}{'spc 2thr':>9}{'p/spc2':>9}"
-       f"{'spc f+b':>8}")
+  peer = describe_peer(emit)
   rng = np.random.default_rng(0)
-  for n in (20_000, 30_000):
-    with warnings.catch_warnings():  # capacity N is meant to cut the voxel set here
-      warnings.simplefilter("ignore")
-      res = voxelize(sweeps, PCR, VS, n)
-    coords = np.concatenate([np.zeros((n, 1), np.int32), res.coords], axis=1)
-    mask = res.mask
-    cj, mj = jnp.asarray(coords), jnp.asarray(mask)
-    tab_ms, _ = jit_time(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1), (cj, mj), args.repeats)
-    nbr = jax.jit(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1))(cj, mj)
-    per_vox = float(np.mean(np.sum(np.asarray(nbr) >= 0, axis=1)[mask]))
-    for c in (64, 128):
-      feats = rng.normal(size=(n, c)).astype(np.float32)
-      kernel = (rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32)
-      fj, kj = jnp.asarray(feats), jnp.asarray(kernel)
-      full_ms, _ = jit_time(lambda f, k, cc, m: sparse.subm_conv3d(f, cc, m, k, SHAPE, 1), (fj, kj, cj, mj),
-                            args.repeats)
-
-      def conv(impl):
-        return lambda f, k, nb: sparse.subm_conv3d(f, cj, mj, k, SHAPE, 1, neighbors=nb, impl=impl)
-
-      def grad(impl):
-        return jax.grad(lambda f, k, nb: jnp.sum(conv(impl)(f, k, nb) ** 2), argnums=(0, 1))
-
-      (g_f, p_f, g_b, p_b), mibs = jit_times([conv("gather"), conv("pairs"), grad("gather"), grad("pairs")],
-                                              (fj, kj, nbr), args.repeats)
-      t = time.perf_counter()
-      ref = naive_conv(feats, coords[mask], kernel)
-      naive_ms = (time.perf_counter() - t) * 1e3
-      errs = [float(np.max(np.abs(np.asarray(conv(i)(fj, kj, nbr))[mask] - ref))) for i in ("gather", "pairs")]
-      if peer is not None:
-        spc_rule, spc, spc_fb = spconv_conv_ms(peer, feats[mask], coords[mask], args.repeats, threads=1)
-        spc2 = spconv_conv_ms(peer, feats[mask], coords[mask], args.repeats, threads=2)[1]
-        extra = f"{spc_rule:10.1f}{spc2:9.1f}{p_f / spc2:9.2f}{spc_fb:8.1f}"
-      else:
-        spc = 15.0 * (n / 20_000) * (c / 64) ** 2  # cached spconv, scaled by work
-        extra = ""
-      emit(f"{n:7d}{c:5d}{per_vox:8.1f}{tab_ms:7.1f}{full_ms:8.1f}{g_f:11.1f}{p_f:10.1f}{g_f / p_f:8.2f}"
-           f"{g_b:11.1f}{p_b:10.1f}{g_b / p_b:8.2f}{f'{mibs[0]:.0f}/{mibs[1]:.0f}':>10}{naive_ms:9.0f}"
-           f"{spc:7.1f}{p_f / spc:13.2f}{f'{errs[0]:.1e}/{errs[1]:.1e}':>18}{extra}")
-  emit("")
+  bench_voxelize(emit, frame, sweeps, peer, args.repeats)
+  bench_subm_conv(emit, sweeps, peer, args.repeats, rng)
   if not args.quick:
-    emit("subm_conv3d rule checks (cached table, fwd / f+b ms, gather vs pairs at the default tile rows)")
-    emit(f"{'set':<22}{'N':>7}{'C':>5}{'nbr/vox':>8}{'gather fwd':>11}{'pairs fwd':>10}{'gather f+b':>11}"
-         f"{'pairs f+b':>10}")
-    cases = []
-    for n in (256, 1024, 4096):
-      with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = voxelize(sweeps, PCR, VS, n)
-      cases.append((f"nuScenes first {n}", np.concatenate([np.zeros((n, 1), np.int32), res.coords], 1), res.mask,
-                    SHAPE))
-    s3 = 27  # a solid 27^3 block: every neighbour present (worst case for the rulebook)
-    g = np.stack(np.meshgrid(*[np.arange(s3)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    cases.append(("solid 27^3 block", np.concatenate([np.zeros((len(g), 1), int), g], 1).astype(np.int32),
-                  np.ones(len(g), bool), (s3, s3, s3)))
-    for name, coords, mask, shape in cases:
-      cj, mj = jnp.asarray(coords), jnp.asarray(mask)
-      nbr = jax.jit(lambda c, m, shape=shape: sparse.neighbor_table(c, m, shape, 1))(cj, mj)
-      per_vox = float(np.mean(np.sum(np.asarray(nbr) >= 0, axis=1)[mask]))
-      for c in (16, 64):
-        fj = jnp.asarray(rng.normal(size=(len(mask), c)).astype(np.float32))
-        kj = jnp.asarray((rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32))
-
-        def conv(impl, cj=cj, mj=mj, shape=shape):
-          return lambda f, k, nb: sparse.subm_conv3d(f, cj, mj, k, shape, 1, neighbors=nb, impl=impl)
-
-        fns = [conv("gather"), conv("pairs")]
-        fns += [jax.grad(lambda f, k, nb, fn=fn: jnp.sum(fn(f, k, nb) ** 2), argnums=(0, 1)) for fn in fns]
-        (a, b, cc, d), _ = jit_times(fns, (fj, kj, nbr), args.repeats)
-        emit(f"{name:<22}{len(mask):7d}{c:5d}{per_vox:8.1f}{a:11.1f}{b:10.1f}{cc:11.1f}{d:10.1f}")
-    emit("")
-    emit("pair tile rows T (20000 voxels, cached table): pairs fwd / f+b ms; default = pair_tile_rows(N, C, C)")
-    with warnings.catch_warnings():
-      warnings.simplefilter("ignore")
-      res = voxelize(sweeps, PCR, VS, 20_000)
-    cj = jnp.asarray(np.concatenate([np.zeros((20_000, 1), np.int32), res.coords], 1))
-    mj = jnp.asarray(res.mask)
-    nbr = jax.jit(lambda c, m: sparse.neighbor_table(c, m, SHAPE, 1))(cj, mj)
-    tiles = (256, 512, 1024, 2048)
-    emit(f"{'C':>5}{'default':>9}" + "".join(f"{f'T={t}':>16}" for t in tiles))
-    for c in (16, 64, 128):
-      fj = jnp.asarray(rng.normal(size=(20_000, c)).astype(np.float32))
-      kj = jnp.asarray((rng.normal(size=(3, 3, 3, c, c)) / math.sqrt(27 * c)).astype(np.float32))
-      fns = []
-      for t in tiles:
-        fw = lambda f, k, nb, t=t: sparse.subm_conv3d(f, cj, mj, k, SHAPE, 1, neighbors=nb, impl="pairs", tile_rows=t)
-        fns += [fw, jax.grad(lambda f, k, nb, fw=fw: jnp.sum(fw(f, k, nb) ** 2), argnums=(0, 1))]
-      ms, _ = jit_times(fns, (fj, kj, nbr), args.repeats)
-      emit(f"{c:5d}{sparse.pair_tile_rows(20_000, c, c):9d}"
-           + "".join(f"{f'{ms[2 * i]:.0f} / {ms[2 * i + 1]:.0f}':>16}" for i in range(len(tiles))))
-    emit("")
-  emit("LION window grouping (jit): window_sort_order + make_groups + gather + scatter, C=128, one direction")
-  emit(f"{'N':>7}{'window (x,y,z)':>16}{'G':>6}{'groups':>8}{'ms':>9}{'peak MiB':>10}")
-  res = voxelize(sweeps, PCR, VS, 200_000)
-  n = int(res.mask.sum())
-  coords = jnp.asarray(np.concatenate([np.zeros((len(res.mask), 1), np.int32), res.coords], axis=1))
-  mask = jnp.asarray(res.mask)
-  feats = jnp.asarray(rng.normal(size=(len(res.mask), 128)).astype(np.float32))
-  for win, g in (((13, 13, 32), 4096), ((13, 13, 8), 1024)):
-    def one_pass(f, c, m, win=win, g=g):
-      return window.lion_layer_apply(f, c, m, SHAPE, 1, win, g, "x", True, lambda x, mk: x * 2.0)
-    ms, mib = jit_time(one_pass, (feats, coords, mask), args.repeats)
-    ng = window.default_num_groups(len(res.mask), g, 1)
-    emit(f"{n:7d}{str(win):>16}{g:6d}{ng:8d}{ms:9.1f}{mib:10.0f}")
-  emit("")
-  if peer is None:
-    emit("spconv columns: the issue's spconv 2.3.8 CPU figures (PointToVoxel 12 ms / 300k points; SubMConv3d "
-         "C=64, 20k voxels ~15 ms cached), scaled linearly in points, voxels and C^2; not re-measured here.")
-  else:
-    emit("spconv columns: measured above in this process (1 thread; voxelize keeps 10 points per voxel; "
-         "spconv = forward with the rulebook cached, spc +rule = built each call, spc 2thr = cached\n"
-         "with 2 threads (fast but its rows can be wrong, #679), spc f+b = forward + backward: nan, spconv's CPU build\n"
-         "has no backward (indice_conv_backward asks for a CUDA stream).")
+    bench_conv_rule_checks(emit, sweeps, args.repeats, rng)
+    bench_pair_tile_rows(emit, sweeps, args.repeats, rng)
+  bench_window_grouping(emit, sweeps, args.repeats, rng)
+  describe_peer_columns(emit, peer)
   load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
   emit(f"load avg at end {load[0]:.1f} (timings on a shared machine scale with it)")
   emit(f"total wall time {time.perf_counter() - t_start:.0f} s")

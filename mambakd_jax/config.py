@@ -28,12 +28,20 @@ LIVOX_CLASSES = ("Pedestrian", "Car", "Motorcyclist")
 SCALES = ("demo", "nuscenes", "livox", "tiny")
 
 
-def knob(cfg, key: str, default):
-  """cfg[key] when the (Config)dict has it, else `default` (attribute lookup for other objects)."""
+_REQUIRED = object()
+
+
+def knob(cfg, key: str, default=_REQUIRED):
+  """cfg[key] when the (Config)dict has it, else `default` (attribute lookup for other objects);
+  without a default a missing key is a KeyError naming it (the default lives in this module)."""
   try:
-    return cfg[key] if key in cfg else default
+    has = key in cfg
+    value = cfg[key] if has else default
   except TypeError:
-    return getattr(cfg, key, default)
+    value = getattr(cfg, key, default)
+  if value is _REQUIRED:
+    raise KeyError(f"config key {key!r} is missing (see mambakd_jax/config.py for its default)")
+  return value
 
 
 def _data_config(scale: str) -> ml_collections.ConfigDict:
@@ -144,11 +152,22 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
   return d
 
 
-def _model_config(scale: str) -> ml_collections.ConfigDict:
-  m = ml_collections.ConfigDict()
-  m.vfe = ml_collections.ConfigDict()
-  m.vfe.num_filters = [128, 128]
+def _demo_div(scale: str) -> int:
+  """Demo scale: the paper's architecture with every channel count divided by 4 (tiny: by 8),
+  windows / groups fitted to the 128 x 128 x 16 synthetic grid; 1 at the paper's scales."""
+  return {"demo": 4, "tiny": 8}.get(scale, 1)
 
+
+def _vfe_config(scale: str) -> ml_collections.ConfigDict:
+  v = ml_collections.ConfigDict()
+  v.num_filters = [128, 128]
+  if scale in ("demo", "tiny"):
+    div = _demo_div(scale)
+    v.num_filters = [128 // div, 128 // div]
+  return v
+
+
+def _backbone3d_config(scale: str) -> ml_collections.ConfigDict:
   b = ml_collections.ConfigDict()
   b.type = "multi_branch"           # multi_branch | lion | sparse_conv
   b.branches = ("shallow", "deep")  # ablation: ("shallow",) or ("deep",)
@@ -183,16 +202,47 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
   b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [2, 1, 1]]
   b.conv_out_channels = 128
   b.conv_out_stride = [2, 1, 1]
-  m.backbone3d = b
+  if scale in ("demo", "tiny"):
+    div = _demo_div(scale)
+    b.feature_dim = 128 // div
+    b.window_shapes = [[8, 8, 16], [8, 8, 8], [8, 8, 4], [8, 8, 2]]
+    b.group_sizes = [512, 256, 128, 64]
+    b.out_window = [8, 8, 1]
+    b.out_group_size = 64
+    b.conv_channels = [16 // (div // 2), 32 // (div // 2), 64 // div, 128 // div]
+    b.conv_blocks = [1, 1, 2, 2]
+    b.conv_out_channels = 128 // div
+  if scale == "tiny":
+    b.num_blocks = 2
+    b.depths = [1, 1]
+    b.shallow_layers = [1, 1]
+    b.window_shapes = [[8, 8, 8], [8, 8, 4]]
+    b.group_sizes = [64, 32]
+    b.out_window = [8, 8, 2]
+    b.out_group_size = 32
+    b.drop_path = 0.0
+    b.dow_strides_z = [2, 2]
+    b.conv_blocks = [1, 1, 1, 1]
+    b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [1, 1, 1]]
+    b.conv_out_stride = [1, 1, 1]
+  return b
 
+
+def _bev_config(scale: str) -> ml_collections.ConfigDict:
   bev = ml_collections.ConfigDict()
   bev.layer_nums = [1, 2, 2]
   bev.layer_strides = [1, 2, 2]
   bev.num_filters = [128, 128, 256]
   bev.upsample_strides = [0.5, 1, 2]
   bev.num_upsample_filters = [128, 128, 128]
-  m.bev = bev
+  if scale in ("demo", "tiny"):
+    div = _demo_div(scale)
+    bev.num_filters = [128 // div, 128 // div, 256 // div]
+    bev.num_upsample_filters = [128 // div] * 3
+  return bev
 
+
+def _head_config(scale: str) -> ml_collections.ConfigDict:
   h = ml_collections.ConfigDict()
   h.type = "transfusion"            # transfusion | center
   h.num_proposals = 200
@@ -224,26 +274,8 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
   h.center_code_weights = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, 1.0, 1.0]
   h.center_loss_weights = {"cls": 1.0, "loc": 0.25}
   h.center_score_thresh = 0.1
-  m.head = h
-
-  m.pruning = ml_collections.ConfigDict(
-      {"width_3db": 1.0, "width_bb": 1.0, "width_dh": 1.0, "depth_3db": 1.0})
-
   if scale in ("demo", "tiny"):
-    # Demo scale: the paper's architecture with every channel count divided by 4 (tiny: by 8),
-    # windows / groups fitted to the 128 x 128 x 16 synthetic grid.
-    div = 4 if scale == "demo" else 8
-    m.vfe.num_filters = [128 // div, 128 // div]
-    b.feature_dim = 128 // div
-    b.window_shapes = [[8, 8, 16], [8, 8, 8], [8, 8, 4], [8, 8, 2]]
-    b.group_sizes = [512, 256, 128, 64]
-    b.out_window = [8, 8, 1]
-    b.out_group_size = 64
-    b.conv_channels = [16 // (div // 2), 32 // (div // 2), 64 // div, 128 // div]
-    b.conv_blocks = [1, 1, 2, 2]
-    b.conv_out_channels = 128 // div
-    bev.num_filters = [128 // div, 128 // div, 256 // div]
-    bev.num_upsample_filters = [128 // div] * 3
+    div = _demo_div(scale)
     h.hidden_channel = 128 // div
     h.ffn_channel = 256 // div
     h.num_heads = 2
@@ -253,21 +285,21 @@ def _model_config(scale: str) -> ml_collections.ConfigDict:
     h.post_center_range = [-30.0, -30.0, -10.0, 30.0, 30.0, 10.0]
     h.max_detections = 64
   if scale == "tiny":
-    b.num_blocks = 2
-    b.depths = [1, 1]
-    b.shallow_layers = [1, 1]
-    b.window_shapes = [[8, 8, 8], [8, 8, 4]]
-    b.group_sizes = [64, 32]
-    b.out_window = [8, 8, 2]
-    b.out_group_size = 32
-    b.drop_path = 0.0
-    b.dow_strides_z = [2, 2]
-    b.conv_blocks = [1, 1, 1, 1]
-    b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [1, 1, 1]]
-    b.conv_out_stride = [1, 1, 1]
     h.num_proposals = 16
     h.max_detections = 16
     h.query_radius = 3
+  return h
+
+
+def _model_config(scale: str) -> ml_collections.ConfigDict:
+  """The unpruned model of `scale`, one builder per component; `make_config` then applies the pruning."""
+  m = ml_collections.ConfigDict()
+  m.vfe = _vfe_config(scale)
+  m.backbone3d = _backbone3d_config(scale)
+  m.bev = _bev_config(scale)
+  m.head = _head_config(scale)
+  m.pruning = ml_collections.ConfigDict(
+      {"width_3db": 1.0, "width_bb": 1.0, "width_dh": 1.0, "depth_3db": 1.0})
   return m
 
 

@@ -12,7 +12,7 @@ from mambakd_jax.train.checkpoint import Checkpointer
 from mambakd_jax.train.optim import adam_onecycle
 from mambakd_jax.train.state import TrainState
 
-# orbax's failed restores leave asyncio 'Event loop is closed' noise behind (harmless, see notes §3).
+# orbax's failed restores leave asyncio 'Event loop is closed' noise behind (harmless: asyncio cleanup after the exception).
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 
 

@@ -44,23 +44,72 @@ def test_serialized_cpu_executable_objects_grow_with_kernels():
   assert 2 <= small < big
 
 
+class _FakeBackend:
+  def __init__(self, platform):
+    self.platform = platform
+    self.loaded = []
+
+  def deserialize_executable(self, serialized, devices, options):
+    self.loaded.append(serialized)
+    return "executable"
+
+
 def test_guarded_read_treats_oversized_entry_as_miss():
-  calls = []
+  calls, gets = [], []
   store = {"small": b"\x7fELF" * 2, "big": b"\x7fELF" * 5}
 
   class FakeCache:
     def get(self, key):
+      gets.append(key)
       return store.get(key)
 
   def read(key, *args):
     calls.append(key)
     return ("executable", 1)
 
-  guarded = compile_cache._guarded_read(read, lambda backend: FakeCache(), lambda b: b, max_objects=3)
-  assert guarded("small", None, None, None) == ("executable", 1)
-  assert guarded("big", None, None, None) == (None, None)
-  assert guarded("absent", None, None, None) == ("executable", 1)   # jax's own miss path decides
-  assert calls == ["small", "absent"]
+  guarded = compile_cache._guarded_read(read, lambda backend: FakeCache(), lambda b: b, lambda b: (b, 1),
+                                        max_objects=3)
+  cpu = _FakeBackend("cpu")
+  assert guarded("small", None, cpu, None) == ("executable", 1)
+  assert guarded("big", None, cpu, None) == (None, None)
+  assert guarded("absent", None, cpu, None) == (None, None)   # a miss, as jax's own read returns
+  assert cpu.loaded == [store["small"]], "only the entry within the limit is loaded"
+  assert gets == ["small", "big", "absent"], "each entry is read once"
+  gpu = _FakeBackend("gpu")
+  assert guarded("big", None, gpu, None) == ("executable", 1)   # other backends: jax's read, unguarded
+  assert calls == ["big"] and not gpu.loaded
+
+
+def test_guarded_write_skips_only_oversized_cpu_executables():
+  written = []
+
+  class FakeExecutable:
+    def __init__(self, n):
+      self.n = n
+
+    def serialize(self):
+      return b"\x7fELF" * self.n
+
+  def write(key, module_name, executable, backend, compile_time):
+    written.append(key)
+
+  guarded = compile_cache._guarded_write(write, max_objects=3)
+  guarded("small", "m", FakeExecutable(2), _FakeBackend("cpu"), 1)
+  guarded("big", "m", FakeExecutable(5), _FakeBackend("cpu"), 1)
+  guarded("big_gpu", "m", FakeExecutable(5), _FakeBackend("gpu"), 1)
+  assert written == ["small", "big_gpu"]
+
+
+def test_guard_is_installed_only_for_the_affected_jaxlib(monkeypatch):
+  assert compile_cache.jaxlib_is_affected("0.10.2")
+  assert compile_cache.jaxlib_is_affected("0.10.0.dev20260101")
+  assert not compile_cache.jaxlib_is_affected("0.9.1")
+  assert not compile_cache.jaxlib_is_affected("0.11.0")
+  from jax._src import compilation_cache as cc
+  before = cc.get_executable_and_time, cc.put_executable_and_time
+  monkeypatch.setattr(compile_cache, "jaxlib_is_affected", lambda version=None: False)
+  assert compile_cache.guard_oversized_entries() is False
+  assert (cc.get_executable_and_time, cc.put_executable_and_time) == before
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="object-file counting is about XLA:CPU executables")
@@ -88,19 +137,19 @@ def test_oversized_executables_are_not_written_to_the_persistent_cache():
     jax.jit(refused)(x).block_until_ready()
     assert not _entries(cache_dir, "refused"), "an executable over the limit is not cached"
     # an existing entry over the (now lower) limit is a miss: recompiled, same values, no crash
-    reads = []
-    real_read = compile_cache._guarded_read
+    real_load = compile_cache._load
 
-    def spy(read, *a, **k):
-      return real_read(lambda *args: reads.append(args[0]) or read(*args), *a, **k)
-
-    compile_cache._guarded_read = spy
-    try:
-      compile_cache.guard_oversized_entries(max_objects=1)
-    finally:
-      compile_cache._guarded_read = real_read
-    np.testing.assert_allclose(np.asarray(jax.jit(make_kept())(x)), want)
-    assert not reads, "the oversized entry was not handed to jax's loader"
+    def loads_of_kept():
+      reads = []
+      compile_cache._load = lambda *args: reads.append(args) or real_load(*args)
+      try:
+        np.testing.assert_allclose(np.asarray(jax.jit(make_kept())(x)), want)
+      finally:
+        compile_cache._load = real_load
+      return reads
+    assert not loads_of_kept(), "the oversized entry was not handed to jax's loader"
+    compile_cache.guard_oversized_entries(max_objects=10_000)
+    assert len(loads_of_kept()) == 1, "within the limit the entry is loaded from the cache"
   finally:
     compile_cache.guard_oversized_entries()
     jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)

@@ -118,7 +118,7 @@ def test_param_count_closed_form(d_model, d_state, d_conv, expand):
 
 
 def test_lion_param_count_d128():
-  # LION's table (anchors-architecture 1.7): in 128*512, out 256*128, per direction conv 4*256+256,
+  # LION's Mamba layer at d_model 128 (mamba-ssm's Mamba block, expand 2): in 128*512, out 256*128, per direction conv 4*256+256,
   # x_proj 256*40, dt_proj 8*256+256, A_log 256*16, D 256; LayerNorm 2*128.
   per_dir = 4 * 256 + 256 + 256 * 40 + 8 * 256 + 256 + 256 * 16 + 256
   assert mamba_block_param_count(128, 16, 4, 2) == 128 * 512 + 256 * 128 + 2 * per_dir + 256

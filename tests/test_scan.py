@@ -104,14 +104,15 @@ def test_chunked_paths_across_chunk_boundaries(reverse, chunk):
   """Many chunks, a ragged last chunk, masked positions: chunked methods == naive."""
   rng = np.random.default_rng(chunk + 10 * reverse)
   x, mask = make_inputs(rng, 2, 21, 3, 2, with_mask=True)
-  dt = scan_lib._prepare_dt(jnp.asarray(x["delta"]), jnp.asarray(x["delta_bias"]), True,
-                            jnp.asarray(mask), jnp.float32)
+  dt = scan_lib._prep_dt(jnp.asarray(x["delta"], jnp.float32), jnp.asarray(x["delta_bias"], jnp.float32),
+                         jnp.asarray(mask), True)
   args = (jnp.asarray(x["u"]), dt, jnp.asarray(x["A"]), jnp.asarray(x["B"]), jnp.asarray(x["C"]))
   ref = naive_scan(x["u"], x["delta"], x["A"], x["B"], x["C"], delta_bias=x["delta_bias"],
                    delta_softplus=True, mask=mask, reverse=reverse)
   ref_core = np.where(mask[..., None], ref, 0.0)  # the bare recurrence leaves masked outputs
-  for fn in (partial(scan_lib._scan_associative, chunk=chunk),
-             partial(scan_lib._scan_fused, chunk=chunk)):
+  fused = lambda u, dt, A, B, C, reverse, chunk: scan_lib._fused_full(
+      u, dt, A, B, C, None, None, None, None, False, reverse, chunk)  # the bare recurrence
+  for fn in (partial(scan_lib._scan_associative, chunk=chunk), partial(fused, chunk=chunk)):
     y = np.where(mask[..., None], np.asarray(fn(*args, reverse)), 0.0)
     np.testing.assert_allclose(y, ref_core, rtol=2e-4, atol=2e-4)
 

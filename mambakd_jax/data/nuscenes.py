@@ -22,7 +22,8 @@ import numpy as np
 
 from mambakd_jax.data import io as pio
 
-# OpenPCDet's general -> detection class mapping (anchors-architecture.md §2.2).
+# OpenPCDet's general -> detection class mapping (`map_name_from_general_to_detection`,
+# pcdet/datasets/nuscenes/nuscenes_utils.py).
 GENERAL_TO_DETECTION = {
     "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
     "human.pedestrian.police_officer": "pedestrian",

@@ -680,23 +680,23 @@ def build_baseline_module(name: str, config: Any) -> nn.Module:
   head = config.model.head
   ov, mr = float(head.gaussian_overlap), int(head.min_radius)
   if name == "fitnet":
-    return FitNetKD(pc, float(knob(b, "fitnet_weight", 1.0)), str(knob(b, "bev_feature", "bev")))
+    return FitNetKD(pc, float(knob(b, "fitnet_weight")), str(knob(b, "bev_feature")))
   if name == "mimic":
-    return MimicKD(pc, float(knob(b, "mimic_weight", 0.1)), int(knob(b, "mimic_grid", 7)),
-                   str(knob(b, "bev_feature", "bev")))
+    return MimicKD(pc, float(knob(b, "mimic_weight")), int(knob(b, "mimic_grid")),
+                   str(knob(b, "bev_feature")))
   if name == "fg":
-    return FGKD(pc, float(knob(b, "fg_weight", 0.01)), ov, mr, bool(knob(b, "fg_soft", False)),
-                str(knob(b, "bev_feature", "bev")))
+    return FGKD(pc, float(knob(b, "fg_weight")), ov, mr, bool(knob(b, "fg_soft")),
+                str(knob(b, "bev_feature")))
   if name == "sparsekd":
-    return SparseKDLoss(pc, float(knob(b, "sparsekd_hm_weight", 15.0)),
-                        float(knob(b, "sparsekd_reg_weight", 0.2)), ov, mr,
-                        float(knob(b, "match_radius", 2.0)))
+    return SparseKDLoss(pc, float(knob(b, "sparsekd_hm_weight")),
+                        float(knob(b, "sparsekd_reg_weight")), ov, mr,
+                        float(knob(b, "match_radius")))
   if name == "pointdistiller":
-    return PointDistillerKD(float(knob(b, "pd_weight", 1.0)), int(knob(b, "pd_num_voxels", 256)),
-                            int(knob(b, "pd_k", 16)), float(knob(b, "pd_temperature", 0.01)),
-                            int(knob(b, "pd_dim", 32)), str(knob(b, "voxel_feature", "final")))
-  return ITKD(pc, float(knob(b, "itkd_lambda", 0.5)), float(knob(b, "match_radius", 2.0)),
-              str(knob(b, "bev_feature", "bev")))
+    return PointDistillerKD(float(knob(b, "pd_weight")), int(knob(b, "pd_num_voxels")),
+                            int(knob(b, "pd_k")), float(knob(b, "pd_temperature")),
+                            int(knob(b, "pd_dim")), str(knob(b, "voxel_feature")))
+  return ITKD(pc, float(knob(b, "itkd_lambda")), float(knob(b, "match_radius")),
+              str(knob(b, "bev_feature")))
 
 
 def make_baseline(config: Any, name: Optional[str] = None, teacher_decode: Optional[Callable] = None,
@@ -717,7 +717,7 @@ def make_baseline(config: Any, name: Optional[str] = None, teacher_decode: Optio
     l_kd, metrics = module.apply(adapter_vars, student_out, teacher_out, batch)
     return l_kd, dict(metrics)
 
-  det_w = 1.0 - float(knob(config.distill.baseline, "itkd_lambda", 0.5)) if name == "itkd" else 1.0
+  det_w = 1.0 - float(knob(config.distill.baseline, "itkd_lambda")) if name == "itkd" else 1.0
   transform = init_student = None
   if name == "sparsekd":
     sk = sparsekd_options(config)
@@ -774,17 +774,17 @@ def sparsekd_options(config: Any) -> SparseKDOptions:
   b = config.distill.baseline
   num_classes = len(config.data.class_names)
   thr = None
-  if bool(knob(b, "sparsekd_label_kd", True)):
-    raw = knob(b, "sparsekd_score_thresh", 0.6)
+  if bool(knob(b, "sparsekd_label_kd")):
+    raw = knob(b, "sparsekd_score_thresh")
     vals = [float(raw)] if np.ndim(raw) == 0 else [float(v) for v in raw]
     if len(vals) == 1:
       vals = vals * num_classes
     if len(vals) != num_classes:
       raise ValueError(f"sparsekd_score_thresh has {len(vals)} values for {num_classes} classes")
     thr = tuple(vals)
-  iou = knob(b, "sparsekd_label_gt_iou", 0.1)
+  iou = knob(b, "sparsekd_label_gt_iou")
   iou = None if iou is None or not 0.0 <= float(iou) < 1.0 else float(iou)
-  return SparseKDOptions(bool(knob(b, "sparsekd_tgi", True)), thr, iou)
+  return SparseKDOptions(bool(knob(b, "sparsekd_tgi")), thr, iou)
 
 
 def label_kd_transform(teacher_decode: Optional[Callable],

@@ -43,9 +43,9 @@ class DistillSpec:
   def from_config(cls, config) -> "DistillSpec":
     k = config.distill
     return cls(alpha=float(k.alpha), beta=float(k.beta), box_aware=bool(k.box_aware),
-               feature_source=str(k.feature_source), feature_reduce=str(k.get("feature_reduce", "sum")),
+               feature_source=str(k.feature_source), feature_reduce=str(k.feature_reduce),
                head_weights=tuple(sorted((str(a), float(b)) for a, b in dict(k.head_weights).items())),
-               box_source=str(k.get("box_source", "gt")), teacher_box_score=float(k.get("teacher_box_score", 0.3)),
+               box_source=str(k.box_source), teacher_box_score=float(k.teacher_box_score),
                voxel_size=tuple(float(v) for v in config.data.voxel_size),
                point_cloud_range=tuple(float(v) for v in config.data.point_cloud_range),
                head_type=str(config.model.head.type), head_stride=float(config.model.head.feature_map_stride))

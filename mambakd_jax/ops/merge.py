@@ -144,7 +144,7 @@ def diffuse_voxels(coords: jax.Array, mask: jax.Array, scores: jax.Array, spatia
 
 
 class PatchMerging3D(nn.Module):
-  """LION voxel merging (§1.8).
+  """LION voxel merging (`PatchMerging3D` of the source named in the module docstring).
 
   descriptor = GELU(LayerNorm(SubMConv3d(C->C, 3, no bias))) replaces the features; optional
   diffusion (top `diff_scale` by channel mean -> 4 zero-feature diagonal copies); parents by
@@ -202,7 +202,7 @@ class PatchMerging3D(nn.Module):
 
 
 class PatchExpanding3D(nn.Module):
-  """LION voxel expanding (§1.9): skip.features + coarse.features[child_to_parent]. No parameters."""
+  """LION voxel expanding (`PatchExpanding3D`): skip.features + coarse.features[child_to_parent]. No parameters."""
 
   @nn.compact
   def __call__(self, coarse: SparseVoxels, skip: SparseVoxels, child_to_parent: jax.Array) -> SparseVoxels:

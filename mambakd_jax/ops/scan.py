@@ -101,17 +101,6 @@ def _compute_dtype(*xs) -> jnp.dtype:
   return jnp.promote_types(jnp.result_type(*dts), jnp.float32)
 
 
-def _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt):
-  dt = delta.astype(cdt)
-  if delta_bias is not None:
-    dt = dt + delta_bias.astype(cdt)
-  if delta_softplus:
-    dt = jax.nn.softplus(dt)
-  if mask is not None:
-    dt = jnp.where(mask[..., None], dt, jnp.zeros((), cdt))
-  return dt
-
-
 def _pad_time(x: Array, multiple: int) -> Array:
   """Zero-pads axis 1 (time) of (batch, L, ...) to a multiple of `multiple`."""
   pad = (-x.shape[1]) % multiple
@@ -230,11 +219,19 @@ def _fused_bwd(u, dt, A, B, C, h_in, dy, reverse, chunk):
 
 
 def _prep_dt(delta, delta_bias, keep, softplus):
-  """dt = delta (+ bias) (-> softplus), zeroed where keep == 0. keep (b, L) float 0/1 or None."""
+  """dt = delta (+ bias) (-> softplus), zeroed where `keep` is off; inputs in the compute dtype.
+
+  keep: None, a (b, L) bool mask (jnp.where: masked dt is exactly 0, whatever delta holds there;
+  the "sequential" / "associative" paths), or (b, L) float 0/1 (dt * keep; the fused / native
+  custom VJPs, which differentiate it with jax.vjp)."""
   dt = delta if delta_bias is None else delta + delta_bias
   if softplus:
     dt = jax.nn.softplus(dt)
-  return dt if keep is None else dt * keep[..., None]
+  if keep is None:
+    return dt
+  if keep.dtype == jnp.bool_:
+    return jnp.where(keep[..., None], dt, jnp.zeros((), dt.dtype))
+  return dt * keep[..., None]
 
 
 def _epilogue(y, u, D, z, keep):
@@ -353,12 +350,6 @@ def fused_chunk(batch: int, length: int, d_state: int, d_inner: int) -> int:
   per_step = max(1, int(batch) * int(d_state) * int(d_inner))
   t = max(8, min(_FUSED_CHUNK, _FUSED_CHUNK_ELEMS // per_step))
   return int(max(1, min(1 << (t.bit_length() - 1), int(length))))
-
-
-def _scan_fused(u, dt, A, B, C, reverse, chunk=_FUSED_CHUNK):
-  """The bare "fused" recurrence (dt already prepared). Same shapes as `_scan_sequential`."""
-  return _fused_full(u, dt, A, B, C, None, None, None, None, False, reverse,
-                     min(chunk, u.shape[1]))
 
 
 def _combine(left, right):
@@ -485,15 +476,15 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     from mambakd_jax.ops.scan_pallas import selective_scan_pallas  # imports Pallas only when used
     return selective_scan_pallas(u, delta, A, B, C, D, z, delta_bias, bool(delta_softplus),
                                  mask=mask, reverse=bool(reverse))
+  cast = lambda x: None if x is None else x.astype(cdt)
   if method in ("fused", "native"):
-    cast = lambda x: None if x is None else x.astype(cdt)
     keep = None if mask is None else mask.astype(cdt)
     y = _fused_skipping_empty_slabs(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
                                     cast(delta_bias), keep, bool(delta_softplus), bool(reverse),
                                     full=_native_full if method == "native" else _fused_full)
     return y.astype(u.dtype)
-  dt = _prepare_dt(delta, delta_bias, delta_softplus, mask, cdt)
-  uc, a, bc, cc = u.astype(cdt), A.astype(cdt), B.astype(cdt), C.astype(cdt)
+  dt = _prep_dt(cast(delta), cast(delta_bias), mask, bool(delta_softplus))
+  uc, a, bc, cc = cast(u), cast(A), cast(B), cast(C)
   if method == "sequential":
     y = _scan_sequential(uc, dt, a, bc, cc, reverse)
   else:
