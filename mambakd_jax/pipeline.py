@@ -350,14 +350,6 @@ ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 _SHIP_IGNORED = ("data.root", "data.num_workers", "data.capacity_buckets")
 
 
-def builtin_checkpoint(name: str) -> str:
-  """The directory of a checkpoint shipped with the package (`mambakd_jax/assets/<name>`)."""
-  d = os.path.join(ASSETS, name)
-  if not os.path.isdir(os.path.join(d, "checkpoints")):
-    raise ValueError(f"no shipped checkpoint {name!r} (looked in {d})")
-  return d
-
-
 def shipped_differences(t_cfg, ckpt_dir: str) -> list:
   """The model / data config keys whose values differ between `t_cfg` and the config a shipped
   checkpoint was trained with (`<ckpt_dir>/config.json`): [] when it is the same teacher on the
@@ -378,9 +370,12 @@ def teacher_stage(config, workdir: str, train_ds, val_ds) -> TeacherStage:
   t_dir = os.path.join(workdir, "teacher")
   ckpt = str(config.teacher.ckpt)
   if ckpt.startswith(BUILTIN):
-    ckpt = builtin_checkpoint(ckpt[len(BUILTIN):])
-    diffs = shipped_differences(t_cfg, ckpt)
-    if diffs:
+    ckpt = os.path.join(ASSETS, ckpt[len(BUILTIN):])
+    if not os.path.isdir(os.path.join(ckpt, "checkpoints")):
+      warnings.warn(f"{config.teacher.ckpt} is not in this installation ({ckpt}): training the teacher instead")
+      ckpt = ""
+    elif shipped_differences(t_cfg, ckpt):
+      diffs = shipped_differences(t_cfg, ckpt)
       warnings.warn(f"the shipped teacher {config.teacher.ckpt} was trained with another config "
                     f"({', '.join(diffs[:4])}{' ...' if len(diffs) > 4 else ''}): training the teacher instead")
       ckpt = ""
