@@ -403,11 +403,8 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.distill = _distill_config()
   c.teacher = ml_collections.ConfigDict()
   c.teacher.config = "teacher"      # name of a configs/<name>.py
-  c.teacher.ckpt = ""               # a checkpoint dir; "" = train the teacher in <workdir>/teacher
-  if scale == "demo":
-    # The demo teacher shipped in mambakd_jax/assets/teacher_demo (experiments/ship_teacher.py), used
-    # when the run's teacher model and data config equal the ones it was trained with.
-    c.teacher.ckpt = "builtin:teacher_demo"
+  c.teacher.ckpt = ""               # a checkpoint dir, or builtin:<name> for one shipped in mambakd_jax/assets
+                                    #   (experiments/ship_teacher.py); "" = train it in <workdir>/teacher
   c.eval = ml_collections.ConfigDict()
   c.eval.num_bev_pictures = 4
   c.eval.livox_distance = 2.0

@@ -1,6 +1,7 @@
-"""The demo teacher shipped in mambakd_jax/assets/teacher_demo (made by experiments/ship_teacher.py):
-it is the teacher of the main job's default config, it restores, and its validation mAP on the first
-samples of the default synthetic data is the recorded one."""
+"""Teachers shipped in mambakd_jax/assets (`--config.teacher.ckpt=builtin:NAME`, made by
+experiments/ship_teacher.py): `pipeline.teacher_stage` loads one only when it was trained with the run's
+teacher model and data config, else trains; and, once mambakd_jax/assets/teacher_demo exists, it is the
+teacher of the main job's default config and its recorded validation mAP is re-computed."""
 
 import json
 import os
@@ -10,7 +11,7 @@ import pytest
 from mambakd_jax import pipeline
 
 SHIPPED = os.path.join(pipeline.ASSETS, "teacher_demo")
-pytestmark = pytest.mark.skipif(not os.path.isdir(SHIPPED), reason="no shipped demo teacher")
+needs_shipped = pytest.mark.skipif(not os.path.isdir(SHIPPED), reason="no shipped demo teacher yet")
 
 
 def _record():
@@ -18,6 +19,7 @@ def _record():
     return json.load(f)
 
 
+@needs_shipped
 def test_shipped_teacher_is_the_default_teacher():
   cfg = pipeline.load_config_file("student_h")
   assert cfg.teacher.ckpt == pipeline.BUILTIN + "teacher_demo"
@@ -26,6 +28,7 @@ def test_shipped_teacher_is_the_default_teacher():
   assert size < 20 * 2 ** 20
 
 
+@needs_shipped
 def test_changed_data_trains_the_teacher_instead():
   cfg = pipeline.load_config_file("student_h")
   t_cfg = pipeline.teacher_config(cfg)
@@ -33,6 +36,7 @@ def test_changed_data_trains_the_teacher_instead():
   assert pipeline.shipped_differences(t_cfg, SHIPPED) == ["data.synthetic.scenes"]
 
 
+@needs_shipped
 @pytest.mark.slow
 def test_shipped_teacher_recorded_validation_map(tmp_path):
   rec = _record()
@@ -46,3 +50,40 @@ def test_shipped_teacher_recorded_validation_map(tmp_path):
   assert rec["check"]["mAP"] >= 0.2      # the teacher detects
   # Another CPU may round the forward differently, which can move a detection across a threshold.
   assert abs(m["mAP"] - rec["check"]["mAP"]) <= 0.01, (m["mAP"], rec["check"])
+
+
+def test_builtin_teacher_loaded_only_for_the_same_model_and_data(tmp_path, monkeypatch):
+  """A fake shipped tiny teacher: loaded (the saved arrays) when the configs match; a changed data key,
+  or a name that is not shipped, trains instead (with a warning)."""
+  import jax
+  import numpy as np
+  from mambakd_jax.bench.complexity import frame_batch
+  from mambakd_jax.train import loop
+  from mambakd_jax.train.checkpoint import Checkpointer
+  cfg = pipeline.load_config_file("student_h", "tiny")
+  t_cfg = pipeline.teacher_config(cfg)
+  variables = jax.device_get(loop.detector_fns(t_cfg).init(jax.random.PRNGKey(3), frame_batch(t_cfg, None)))
+  ship = tmp_path / "assets" / "fake"
+  with Checkpointer(str(ship / "checkpoints"), async_save=False) as ck:
+    ck.save(7, variables, meta={"run": loop.run_signature(t_cfg, ("model",))})
+  (ship / "config.json").write_text(t_cfg.to_json_best_effort())
+  monkeypatch.setattr(pipeline, "ASSETS", str(tmp_path / "assets"))
+  trained = []
+  monkeypatch.setattr(pipeline, "train_detector",
+                      lambda c, d, *a, **k: (trained.append(d) or {"params": {}}, loop.LoopResult(None, [], 0, None, {})))
+
+  cfg.teacher.ckpt = "builtin:fake"
+  got = pipeline.teacher_stage(cfg, str(tmp_path / "wd"), None, None)
+  assert not trained and got.history is None and "fake" in got.eval_tag
+  for a, b in zip(jax.tree.leaves(got.variables), jax.tree.leaves(variables)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+  changed = cfg.copy_and_resolve_references()
+  changed.data.synthetic.scenes = int(changed.data.synthetic.scenes) + 1
+  assert pipeline.shipped_differences(pipeline.teacher_config(changed), str(ship)) == ["data.synthetic.scenes"]
+  with pytest.warns(UserWarning, match="another config .*data.synthetic.scenes"):
+    pipeline.teacher_stage(changed, str(tmp_path / "wd2"), None, None)
+  cfg.teacher.ckpt = "builtin:absent"
+  with pytest.warns(UserWarning, match="not in this installation"):
+    pipeline.teacher_stage(cfg, str(tmp_path / "wd3"), None, None)
+  assert trained == [str(tmp_path / "wd2" / "teacher"), str(tmp_path / "wd3" / "teacher")]
