@@ -238,7 +238,7 @@ def train_detector(config, workdir: str, train_ds, val_ds, desc: str = "train",
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
   step = sharding.jit_data_parallel(train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh)
-  eval_fn = _eval_fn(config, fns, val_ds, workdir, desc)
+  eval_fn = _eval_fn(config, val_ds, workdir, desc)
   res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
                       step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, eval_fn=eval_fn, desc=desc)
   return variables_of(res.state), res
@@ -253,7 +253,7 @@ def _write_eval(workdir: str, key: str, metrics: Mapping[str, Any]) -> None:
   fileio.write_json(os.path.join(workdir, "eval.json"), {"key": key, "metrics": metrics}, indent=2)
 
 
-def _eval_fn(config, fns, val_ds, workdir: str, tag: str) -> Optional[Callable]:
+def _eval_fn(config, val_ds, workdir: str, tag: str) -> Optional[Callable]:
   """Periodic validation inside the loop (nuScenes metrics, or the Livox AP on custom data); the
   result of the last one is cached for the final table."""
 
@@ -303,7 +303,7 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
 
   res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
                       step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, step_args=(teacher_variables,),
-                      eval_fn=_eval_fn(config, s_fns, val_ds, workdir, "distill"), desc="distill")
+                      eval_fn=_eval_fn(config, val_ds, workdir, "distill"), desc="distill")
   return variables_of(res.state), res
 
 
@@ -374,8 +374,7 @@ def teacher_stage(config, workdir: str, train_ds, val_ds) -> TeacherStage:
     if not os.path.isdir(os.path.join(ckpt, "checkpoints")):
       warnings.warn(f"{config.teacher.ckpt} is not in this installation ({ckpt}): training the teacher instead")
       ckpt = ""
-    elif shipped_differences(t_cfg, ckpt):
-      diffs = shipped_differences(t_cfg, ckpt)
+    elif (diffs := shipped_differences(t_cfg, ckpt)):
       warnings.warn(f"the shipped teacher {config.teacher.ckpt} was trained with another config "
                     f"({', '.join(diffs[:4])}{' ...' if len(diffs) > 4 else ''}): training the teacher instead")
       ckpt = ""
