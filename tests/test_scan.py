@@ -226,8 +226,12 @@ def test_bfloat16_inputs_return_bfloat16():
   np.testing.assert_allclose(np.asarray(y, np.float32), ref, rtol=3e-2, atol=3e-2)
 
 
-def test_auto_method_by_backend():
+def test_auto_method_by_backend(monkeypatch):
+  from mambakd_jax.ops import scan_cpu
+  assert scan_lib.default_method("cpu") == ("native" if scan_cpu.available() else "fused")
+  monkeypatch.setattr(scan_cpu, "available", lambda: False)   # no C++ compiler: the pure-JAX kernel
   assert scan_lib.default_method("cpu") == "fused"
+  monkeypatch.undo()
   assert scan_lib.default_method("gpu") == "associative"
   assert scan_lib.default_method("tpu") == "associative"
   rng = np.random.default_rng(4)

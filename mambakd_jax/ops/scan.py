@@ -35,10 +35,11 @@ Methods:
                 Forward-mode (jvp) is not defined for it; use "sequential" for that. With a
                 mask and >= 32 rows, the rows run in up to 4 slabs and a slab with no unmasked
                 position is skipped (`num_row_slabs`): LION's unused groups cost nothing.
-  "native"      CPU, opt-in: the recurrence and its adjoint as a C++ kernel registered with XLA's
-                FFI (`ops/scan_cpu.py`, built on first use), with the rest (dt, epilogue, row
-                slabs) as "fused". float32; other dtypes run "fused".
-  "auto"        "fused" on CPU, "associative" on GPU/TPU.
+  "native"      CPU: the recurrence and its adjoint as a C++ kernel registered with XLA's FFI
+                (`ops/scan_cpu.py`, built on first use), with the rest (dt, epilogue, row slabs)
+                as "fused". float32; other dtypes run "fused". "auto" picks it on CPU.
+  "auto"        "native" on CPU where the native kernel builds, else "fused"; "associative" on
+                GPU/TPU.
   "pallas"      a Pallas kernel for the Triton GPU backend (`ops/scan_pallas.py`): one program per
                 (row, channel block) holds its state in registers over an in-kernel loop over L;
                 custom-VJP backward from states saved per chunk. Interpret mode on CPU (tests).
@@ -432,11 +433,15 @@ def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softp
 
 
 def default_method(backend: Optional[str] = None) -> str:
-  """The method "auto" resolves to on `backend` (default: jax's default backend): "fused" on CPU,
-  "associative" on GPU / TPU. ("native" is opt-in: 1.3-2x faster than "fused" on an isolated
-  fwd+bwd scan here, but not yet faster inside a whole train step; see docs/bench_steps.txt.)"""
+  """The method "auto" resolves to on `backend` (default: jax's default backend): on CPU "native"
+  where the native kernel builds (`ops/scan_cpu.py`), else "fused"; "associative" on GPU / TPU.
+  (Demo student-h train step on a 2-core CPU: 2.15 s fused vs 1.11 s native, KD step 3.21 vs
+  2.49 s; benchmarks/steps.py, docs/bench_steps_native.txt.)"""
   backend = backend or jax.default_backend()
-  return "fused" if backend == "cpu" else "associative"
+  if backend != "cpu":
+    return "associative"
+  from mambakd_jax.ops import scan_cpu
+  return "native" if scan_cpu.available() else "fused"
 
 
 def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,

@@ -5,7 +5,7 @@ entering every chunk of 64 steps) and its adjoint (the same math as `scan._fused
 chunk's states and decays recomputed from its saved state). They keep one (d_inner, d_state)
 state per row in cache for the whole sequence and split rows over threads, so a step costs a few
 vector instructions instead of a dozen XLA kernels. `selective_scan(..., method="native")` uses
-them for float32 (opt-in: "auto" stays on "fused" until a whole train step is measured faster).
+them for float32, and so does "auto" on CPU whenever the library builds (else "auto" is "fused").
 
 The library is compiled once per source / compiler / CPU with the system C++ compiler
 (`$CXX`, else `c++`; jaxlib ships the FFI headers) into ~/.cache/mambakd_jax/native (or
