@@ -14,9 +14,13 @@ compiled (lazily, as in training) and the step time is the mean over the batches
   baseline:   one static capacity (config.data.capacity_buckets = []), one MambaBlock per
               direction (backbone3d.stack_directions = False) and the pure-JAX "fused" scan:
               the code before capacity buckets.
-  native_scan: the configs as they are, with the opt-in native CPU scan kernel
-              (ops/scan_cpu.py) instead of the pure-JAX "fused" scan "auto" picks.
+  fused_scan: the configs as they are, with the pure-JAX "fused" scan instead of the native CPU
+              kernel (ops/scan_cpu.py) that "auto" picks on CPU since 2026-12-20.
   current:    the configs as they are.
+
+--profile DIR: after timing, each child traces 2 more runs of its step (jax.profiler, perfetto
+trace and HLO under DIR/<step>_<variant>) and prints where the op time went, by op kind and by
+the Python source line of each op.
 
 Roofline: FLOPs and bytes accessed of each compiled step from XLA's cost analysis, the achieved
 GFLOP/s and GB/s, next to this machine's measured f32 matmul peak and copy bandwidth (both measured
@@ -39,7 +43,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "native_scan", "current")
+VARIANTS = ("baseline", "fused_scan", "current")
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -47,8 +51,8 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.data.capacity_buckets = []
     cfg.model.backbone3d.stack_directions = False
     cfg.model.backbone3d.scan_method = "fused"
-  elif variant == "native_scan":
-    cfg.model.backbone3d.scan_method = "native"
+  elif variant == "fused_scan":
+    cfg.model.backbone3d.scan_method = "fused"
   elif variant != "current":
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
@@ -108,7 +112,64 @@ class _ComposedCompiled:
     return [_object_count(self.t), _object_count(self.k)]
 
 
-def child(step: str, variant: str, scale: str, student: str, batches: int, repeats: int, workdir: str) -> dict:
+def top_ops(trace_dir: str, top: int = 20) -> dict:
+  """Self time (ms, summed over the trace) of the XLA ops in the perfetto trace under trace_dir,
+  grouped by op kind (the HLO name without its number) and by the module path (first 3 levels)
+  and the jax primitive the op's metadata names (from the hlo_*.txt beside the trace; primitives
+  indented): {"by_kind": [(kind, ms, count)], "by_source": [(path or primitive, ms, count)],
+  "op_ms": total}. Nested events (while / cond bodies)
+  count only their own time."""
+  import collections
+  import glob
+  import gzip
+  import re
+  paths = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+  if not paths:
+    return {}
+  where = {}  # op name -> (module path, primitive) from the op_name metadata
+  for hp in glob.glob(os.path.join(trace_dir, "hlo_*.txt")):
+    with open(hp) as f:
+      for line in f:
+        m = re.match(r"\s*(?:ROOT )?%?([\w.-]+) = .*op_name=\"([^\"]+)\"", line)
+        if m:
+          parts = [q for q in m.group(2).split("/") if q and not q.startswith(("jit(", "jvp(", "transpose("))
+                   and q not in ("while", "body", "cond", "branch_0_fun", "branch_1_fun", "checkpoint", "remat")]
+          mods = [q for q in parts[:-1] if not q.startswith(("vmap(", "pjit(", "custom_vjp"))]
+          where[m.group(1)] = ("/".join(mods[:3]) or "-", parts[-1] if parts else "?")
+  with gzip.open(sorted(paths)[-1], "rt") as f:
+    events = json.load(f)
+  events = events.get("traceEvents", events) if isinstance(events, dict) else events
+  threads = collections.defaultdict(list)
+  for e in events:
+    if e.get("ph") == "X" and "dur" in e and "hlo_op" in e.get("args", {}):
+      threads[(e.get("pid"), e.get("tid"))].append(e)
+  kind_ms, kind_n, src_ms, src_n = (collections.Counter() for _ in range(4))
+  for es in threads.values():
+    es.sort(key=lambda e: (e["ts"], -e["dur"]))
+    stack, child_us = [], collections.Counter()
+    for i, e in enumerate(es):
+      while stack and es[stack[-1]]["ts"] + es[stack[-1]]["dur"] <= e["ts"]:
+        stack.pop()
+      if stack:
+        child_us[stack[-1]] += e["dur"]
+      stack.append(i)
+    for i, e in enumerate(es):
+      ms = (e["dur"] - child_us[i]) / 1e3
+      name = e["args"]["hlo_op"]
+      kind = re.sub(r"\.\d+$", "", name)
+      kind_ms[kind] += ms
+      kind_n[kind] += 1
+      mod, prim = where.get(name, ("?", "?"))
+      for key in (mod, "  " + prim):  # module paths, and primitives (indented)
+        src_ms[key] += ms
+        src_n[key] += 1
+  return {"op_ms": round(sum(kind_ms.values()), 1),
+          "by_kind": [(k, round(v, 1), kind_n[k]) for k, v in kind_ms.most_common(top)],
+          "by_source": [(k, round(v, 1), src_n[k]) for k, v in src_ms.most_common(2 * top)]}
+
+
+def child(step: str, variant: str, scale: str, student: str, batches: int, repeats: int, workdir: str,
+          profile: str = "") -> dict:
   """One measurement (runs in its own process)."""
   import jax
   import jax.numpy as jnp
@@ -174,6 +235,19 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       jax.block_until_ready(r["compiled"](*args_of(jb)))
       best = min(best, time.perf_counter() - t0)
     r["times"].append(best)
+  ops = []
+  if profile:
+    out = os.path.join(profile, f"{step}_{variant}")
+    last = next(iter(rungs.values()))["compiled"]
+    parts = [last.t, last.k] if isinstance(last, _ComposedCompiled) else [last]
+    os.makedirs(out, exist_ok=True)
+    for i, part in enumerate(parts):  # op name -> source line, for reading the trace
+      with open(os.path.join(out, f"hlo_{i}.txt"), "w") as f:
+        f.write(part.as_text())
+    with jax.profiler.trace(out, create_perfetto_trace=True):
+      for _ in range(2):
+        jax.block_until_ready(last(*args_of(jb)))
+    ops = top_ops(out)
   per_batch = [t for r in rungs.values() for t in r["times"]]
   step_s = float(np.mean(per_batch))
   flops = float(np.mean([r["cost"]["flops"] for r in rungs.values() for _ in r["times"]]))
@@ -190,6 +264,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       "compile_s_max": round(max(r["trace_s"] + r["compile_s"] for r in rungs.values()), 1),
       "achieved_gflops": round(flops / step_s / 1e9, 2), "achieved_gbs": round(nbytes / step_s / 1e9, 2),
       "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
+      "top_ops": ops,
   }
 
 
@@ -226,12 +301,13 @@ def main() -> None:
   ap.add_argument("--repeats", type=int, default=2)
   ap.add_argument("--workdir", default="/tmp/mambakd_bench_steps")
   ap.add_argument("--json", default="", help="also write all rows to this JSON file")
+  ap.add_argument("--profile", default="", help="trace each step into this folder; print its top ops")
   ap.add_argument("--child", default="", help=argparse.SUPPRESS)
   args = ap.parse_args()
   if args.child:
     step, variant = args.child.split(":")
     print("RESULT " + json.dumps(child(step, variant, args.scale, args.student, args.batches, args.repeats,
-                                       args.workdir)), flush=True)
+                                       args.workdir, args.profile)), flush=True)
     return
   import jax
   lim = machine_limits()
@@ -244,7 +320,7 @@ def main() -> None:
     for variant in [v.strip() for v in args.variants.split(",") if v.strip()]:
       cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{step}:{variant}", "--scale", args.scale,
              "--student", args.student, "--batches", str(args.batches), "--repeats", str(args.repeats),
-             "--workdir", args.workdir]
+             "--workdir", args.workdir] + (["--profile", os.path.abspath(args.profile)] if args.profile else [])
       p = subprocess.run(cmd, env=env, capture_output=True, text=True)
       line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
       if p.returncode != 0 or not line:
@@ -258,9 +334,15 @@ def main() -> None:
             f"peak RSS {r['peak_rss_gb']:5.2f} GB | rungs {sorted(int(v) for v in r['rungs'])} | "
             f"{r['achieved_gflops']:6.2f} GFLOP/s ({pct:.1f} % of matmul peak), {r['achieved_gbs']:6.2f} GB/s | "
             f"objects {[v['objects'] for v in r['rungs'].values()]}", flush=True)
+      ops = r.get("top_ops") or {}
+      if ops:
+        print(f"    profile: {ops['op_ms']:.0f} ms of op self time over 2 runs; by op kind | by module / primitive")
+        kinds = ops["by_kind"] + [("", 0.0, 0)] * (len(ops["by_source"]) - len(ops["by_kind"]))
+        for (k, kms, kn), (w, wms, wn) in zip(kinds, ops["by_source"]):
+          print(f"    {kms:8.1f} ms x{kn:<6d} {k[:34]:34s} | {wms:8.1f} ms x{wn:<6d} {w[:40]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "native_scan"):
+    for base in ("baseline", "fused_scan"):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "

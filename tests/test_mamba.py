@@ -174,7 +174,7 @@ def _embed_with_padding(rng, seqs, total):
   return x, mask, slots
 
 
-@pytest.mark.parametrize("scan_method", ["auto", "associative"])
+@pytest.mark.parametrize("scan_method", ["auto", "fused", "associative"])
 def test_block_matches_numpy_reference_with_padding_anywhere(scan_method, params):
   rng = np.random.default_rng(1)
   block = MambaBlock(D_MODEL, d_state=D_STATE, scan_method=scan_method)
@@ -240,6 +240,23 @@ def test_grad_under_jit_nan_padding_gets_zero_gradient(params):
   assert np.abs(np.asarray(gx)[np.asarray(mask)]).sum() > 0
   y = _apply(block, params, x, mask)
   assert np.isfinite(y).all() and np.all(y[~np.asarray(mask)] == 0.0)
+
+
+def test_two_scan_and_one_scan_paths_have_equal_gradients(params):
+  """The native kernel's path (a forward and a reverse scan) and the pure-JAX path (one scan over the
+  directions interleaved along the batch, the backward one flipped) are the same function."""
+  from mambakd_jax.ops import scan_cpu
+  if not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  mask = jnp.array([[1, 1, 0, 1, 1, 0, 1], [0, 0, 0, 0, 0, 0, 0], [0, 1, 1, 1, 1, 1, 1]], bool)
+  x = jax.random.normal(jax.random.PRNGKey(3), (3, 7, D_MODEL))
+  grads = {}
+  for method in ("native", "fused"):
+    block = MambaBlock(D_MODEL, d_state=D_STATE, scan_method=method)
+    grads[method] = jax.jit(jax.grad(lambda p, x: jnp.sum(jnp.sin(block.apply(p, x, mask))), argnums=(0, 1)))(
+        params, x)
+  for a, b in zip(jax.tree_util.tree_leaves(grads["native"]), jax.tree_util.tree_leaves(grads["fused"])):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5)
 
 
 def test_value_errors(params):

@@ -69,3 +69,33 @@ def test_unavailable_native_gives_one_clear_error(monkeypatch):
   x, _ = make_inputs(np.random.default_rng(0), 1, 4, 2, 2)
   with pytest.raises(RuntimeError, match="method 'native' is unavailable: no C\\+\\+ compiler"):
     selective_scan(**x, method="native")
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_native_skips_fully_masked_rows_exactly(reverse):
+  """Rows with no unmasked position are skipped by the kernel (no row slabs on this path): outputs and
+  every gradient equal the sequential reference's, including the rows next to skipped ones."""
+  if not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  rng = np.random.default_rng(7)
+  x, mask = make_inputs(rng, 6, 70, 8, 16, with_mask=True)
+  mask = np.array(mask)
+  mask[1] = False
+  mask[4] = False
+  x["A"] = -rng.uniform(0.2, 2.0, (6, 8, 16)).astype(np.float32)
+  names = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")
+
+  def loss(method, *args):
+    out = selective_scan(*args[:5], D=args[5], z=args[6], delta_bias=args[7], method=method,
+                         delta_softplus=True, mask=mask, reverse=reverse)
+    return jnp.sum(jnp.sin(out)), out
+
+  res = {m: jax.jit(jax.value_and_grad(lambda *a, m=m: loss(m, *a), argnums=tuple(range(8)), has_aux=True))(
+      *[x[k] for k in names]) for m in ("sequential", "native")}
+  (_, y_n), g_n = res["native"]
+  (_, y_s), g_s = res["sequential"]
+  np.testing.assert_allclose(np.asarray(y_n), np.asarray(y_s), rtol=1e-4, atol=1e-5)
+  assert not np.asarray(y_n)[[1, 4]].any()
+  for k, a, b in zip(names, g_n, g_s):
+    scale = float(np.max(np.abs(np.asarray(b)))) + 1e-6
+    np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=k)

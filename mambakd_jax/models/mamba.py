@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mambakd_jax.ops.scan import selective_scan
+from mambakd_jax.ops.scan import resolve_method, selective_scan
 
 Array = jax.Array
 
@@ -210,14 +210,23 @@ class MambaBlock(nn.Module):
     return u, delta, b_mat, c_mat, -jnp.exp(a_log.astype(jnp.float32)), d_skip
 
   def _bidirectional_scan(self, x_in: Array, z: Array, mask: Optional[Array]) -> Array:
-    """y_fwd + y_bwd (G, L, d_inner) with ONE selective scan: the backward direction's inputs are
-    flipped along L and interleaved with the forward's along the batch axis (row 2g forward,
-    2g + 1 backward of group g), with a per-row A. (Same math as a forward scan plus a reverse
-    scan; half the scan loops to compile and run; all-padding groups stay whole rows at the end,
-    which the fused scan skips.)"""
+    """(y_fwd + y_bwd) * silu(z), (G, L, d_inner).
+
+    With the native CPU kernel: a forward scan and a reverse scan (its loop is in C++, so two
+    calls cost no compile time, and no input is flipped or copied). Otherwise ONE selective scan:
+    the backward direction's inputs are flipped along L and interleaved with the forward's along
+    the batch axis (row 2g forward, 2g + 1 backward of group g), with a per-row A: the same math,
+    half the scan loops to compile and run; all-padding groups stay whole rows at the end, which
+    the fused scan skips."""
     g = x_in.shape[0]
     fwd = self._direction(x_in, "", backward=False)
     bwd = self._direction(x_in, "_b", backward=True)
+    if resolve_method(self.scan_method) == "native":
+      y_f, y_b = (selective_scan(u, delta, a, b_mat, c_mat, d_skip, delta_softplus=True, mask=mask,
+                                 reverse=rev, method="native")
+                  for (u, delta, b_mat, c_mat, a, d_skip), rev in ((fwd, False), (bwd, True)))
+      out = (y_f + y_b) * jax.nn.silu(z)
+      return out if mask is None else jnp.where(mask[..., None], out, jnp.zeros((), out.dtype))
     flip = lambda t: jnp.flip(t, axis=1)
     interleave = lambda f, b: jnp.stack([f, b], axis=1).reshape((2 * g,) + f.shape[1:])
     u, delta, b_mat, c_mat = (interleave(f, flip(b)) for f, b in zip(fwd[:4], bwd[:4]))

@@ -36,8 +36,9 @@ Methods:
                 mask and >= 32 rows, the rows run in up to 4 slabs and a slab with no unmasked
                 position is skipped (`num_row_slabs`): LION's unused groups cost nothing.
   "native"      CPU: the recurrence and its adjoint as a C++ kernel registered with XLA's FFI
-                (`ops/scan_cpu.py`, built on first use), with the rest (dt, epilogue, row slabs)
-                as "fused". float32; other dtypes run "fused". "auto" picks it on CPU.
+                (`ops/scan_cpu.py`, built on first use), with dt and the epilogue as "fused"; no
+                row slabs: the kernel skips each fully masked row itself.
+                float32; other dtypes run "fused". "auto" picks it on CPU.
   "auto"        "native" on CPU where the native kernel builds, else "fused"; "associative" on
                 GPU/TPU.
   "pallas"      a Pallas kernel for the Triton GPU backend (`ops/scan_pallas.py`): one program per
@@ -313,19 +314,25 @@ def _rows_a(A, b):
   return jnp.broadcast_to(_a_state_major(A), (b, A.shape[-1], A.shape[-2]))
 
 
+def _live_rows(keep):
+  """(b,) int32: 1 for rows with an unmasked position (None: every row); the native kernel skips the others."""
+  return None if keep is None else jnp.any(keep > 0, axis=1).astype(jnp.int32)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(9, 10, 11))
 def _native_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
-  """As `_fused_full`, with the recurrence and its adjoint in the native kernel (`ops/scan_cpu.py`)."""
+  """As `_fused_full`, with the recurrence and its adjoint in the native kernel (`ops/scan_cpu.py`),
+  which skips fully masked rows itself."""
   from mambakd_jax.ops import scan_cpu
   dt = _prep_dt(delta, delta_bias, keep, softplus)
-  y, _ = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse)
+  y, _ = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse, _live_rows(keep))
   return _epilogue(y, u, D, z, keep)
 
 
 def _native_full_fwd(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
   from mambakd_jax.ops import scan_cpu
   dt = _prep_dt(delta, delta_bias, keep, softplus)
-  y_core, starts = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse)
+  y_core, starts = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse, _live_rows(keep))
   return _epilogue(y_core, u, D, z, keep), (u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts)
 
 
@@ -334,7 +341,8 @@ def _native_full_bwd(softplus, reverse, chunk, res, g_out):
   u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts = res
 
   def core(dt, dy):
-    du, ddt, d_a, d_b, d_c = scan_cpu.core_bwd(u, dt, _rows_a(A, u.shape[0]), B, C, dy, starts, reverse)
+    du, ddt, d_a, d_b, d_c = scan_cpu.core_bwd(u, dt, _rows_a(A, u.shape[0]), B, C, dy, starts, reverse,
+                                               _live_rows(keep))
     return du, ddt, (jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)), d_b, d_c
 
   return _full_bwd(core, softplus, u, delta, A, B, C, D, z, delta_bias, keep, y_core, g_out)
@@ -400,7 +408,7 @@ def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softp
   """`_fused_full` over row slabs, skipping slabs whose rows are all masked (their output is 0,
   exactly what the full scan gives there; gradients through skipped slabs are 0 too)."""
   b, length, d = u.shape
-  k = num_row_slabs(b, keep is not None)
+  k = 1 if full is _native_full else num_row_slabs(b, keep is not None)  # native: skips per row
   if k == 1:
     return full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
                        fused_chunk(b, length, A.shape[-1], d))
@@ -444,6 +452,11 @@ def default_method(backend: Optional[str] = None) -> str:
   return "native" if scan_cpu.available() else "fused"
 
 
+def resolve_method(method: str, backend: Optional[str] = None) -> str:
+  """`method` with "auto" replaced by what it runs on `backend` (see `default_method`)."""
+  return default_method(backend) if method == "auto" else method
+
+
 def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
                    D: Optional[Array] = None, z: Optional[Array] = None,
                    delta_bias: Optional[Array] = None, delta_softplus: bool = False, *,
@@ -470,8 +483,7 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     y: (batch, L, d_inner) in u's dtype.
   """
   _check_inputs(u, delta, A, B, C, D, z, delta_bias, mask, method)
-  if method == "auto":
-    method = default_method()
+  method = resolve_method(method)
   cdt = _compute_dtype(u, delta, A, B, C, D, z, delta_bias)
   if method == "native" and cdt != jnp.float32:
     method = "fused"  # the native kernel is float32; float64 (x64 tests) runs the same math in JAX

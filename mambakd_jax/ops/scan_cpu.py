@@ -105,22 +105,28 @@ def _require():
 CHUNK = 64  # kChunk of csrc/scan_cpu.cc: steps between saved states
 
 
-def core_fwd(u, dt, A, B, C, reverse: bool):
+def _live(live, rows: int):
+  return jnp.ones((rows,), jnp.int32) if live is None else jnp.asarray(live, jnp.int32)
+
+
+def core_fwd(u, dt, A, B, C, reverse: bool, live=None):
   """(y (R, L, D), starts (R, ceil(L / CHUNK), N, D)): the recurrence's output and the state entering
   each chunk (the backward's residual). u, dt (R, L, D), A (R, N, D) (state-major), B, C (R, L, N),
-  float32."""
+  float32. live: optional (R,) int / bool; rows where it is 0 are skipped and output zeros (valid
+  only where such a row's dt is all 0, i.e. the row is fully masked)."""
   _require()
   r, length, d = u.shape
   n = B.shape[-1]
   outs = (jax.ShapeDtypeStruct(u.shape, jnp.float32),
           jax.ShapeDtypeStruct((r, -(-length // CHUNK), n, d), jnp.float32))
   return jax.ffi.ffi_call("mambakd_scan_fwd", outs, vmap_method="sequential")(
-      u, dt, A, B, C, reverse=np.int64(bool(reverse)))
+      u, dt, A, B, C, _live(live, r), reverse=np.int64(bool(reverse)))
 
 
-def core_bwd(u, dt, A, B, C, dy, starts, reverse: bool):
-  """(du, ddt, dA, dB, dC) of sum(dy * y) for y = core_fwd(...)[0]; dA per row (R, N, D)."""
+def core_bwd(u, dt, A, B, C, dy, starts, reverse: bool, live=None):
+  """(du, ddt, dA, dB, dC) of sum(dy * y) for y = core_fwd(...)[0]; dA per row (R, N, D). Rows with
+  live == 0 get zero gradients (the caller's mask zeroes them anyway)."""
   _require()
   outs = tuple(jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (u, dt, A, B, C))
   return jax.ffi.ffi_call("mambakd_scan_bwd", outs, vmap_method="sequential")(
-      u, dt, A, B, C, dy, starts, reverse=np.int64(bool(reverse)))
+      u, dt, A, B, C, _live(live, u.shape[0]), dy, starts, reverse=np.int64(bool(reverse)))

@@ -4,7 +4,9 @@
 // bias / softplus / mask, the D skip and the silu(z) gate):
 //   h_t[d, n] = exp(dt_t[d] A[d, n]) h_{t-1}[d, n] + dt_t[d] u_t[d] B_t[n],   y_t[d] = sum_n C_t[n] h_t[d, n]
 // Shapes (row-major, float32): u, dt, y (R, L, D); B, C (R, L, N); A and dA (R, N, D).
-// reverse != 0 runs the recurrence from t = L-1 down to 0.
+// reverse != 0 runs the recurrence from t = L-1 down to 0. live (R,) int32: rows with live == 0
+// (all positions masked) are not computed; their outputs are written as zeros (exact: their dt is 0,
+// so h stays 0, and the caller zeroes their output and input gradients).
 //
 // One (D, N) state per row stays in cache for the whole sequence; rows are split over threads.
 // The forward also writes the state entering every chunk of kChunk steps; the backward starts
@@ -173,11 +175,20 @@ ffi::Error CheckShapes(ffi::Buffer<ffi::F32>& u, ffi::Buffer<ffi::F32>& dt, ffi:
 
 // Outputs y and the state entering every chunk of kChunk steps (R, ceil(L / kChunk), N, D), the
 // residual the backward starts from.
+ffi::Error CheckLive(ffi::Buffer<ffi::S32>& live, const Dims& s) {
+  if (live.element_count() != s.rows) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: live must have one entry per row");
+  }
+  return ffi::Error::Success();
+}
+
 ffi::Error ScanFwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::Buffer<ffi::F32> A,
-                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, int64_t reverse,
-                       ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> starts) {
+                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::S32> live,
+                       int64_t reverse, ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> starts) {
   Dims s;
   if (auto e = CheckShapes(u, dt, A, B, C, &s); e.failure()) return e;
+  if (auto e = CheckLive(live, s); e.failure()) return e;
+  const int32_t* plive = live.typed_data();
   const float *pu = u.typed_data(), *pdt = dt.typed_data(), *pa = A.typed_data();
   const float *pb = B.typed_data(), *pc = C.typed_data();
   float* py = y->typed_data();
@@ -187,6 +198,11 @@ ffi::Error ScanFwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::B
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: starts has the wrong size");
   }
   ParallelRows(s.rows, s.length * DN, [&](int64_t r) {
+    if (!plive[r]) {
+      std::fill(py + r * s.length * s.d, py + (r + 1) * s.length * s.d, 0.f);
+      std::fill(ps + r * chunks * DN, ps + (r + 1) * chunks * DN, 0.f);
+      return;
+    }
     std::vector<float> h(DN, 0.f), acc(s.d);
     for (int64_t st = 0; st < s.length; ++st) {
       if (st % kChunk == 0) std::copy(h.begin(), h.end(), ps + (r * chunks + st / kChunk) * DN);
@@ -197,12 +213,14 @@ ffi::Error ScanFwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::B
 }
 
 ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::Buffer<ffi::F32> A,
-                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::F32> dy,
-                       ffi::Buffer<ffi::F32> starts_in, int64_t reverse, ffi::ResultBuffer<ffi::F32> du, ffi::ResultBuffer<ffi::F32> ddt,
+                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::S32> live,
+                       ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> starts_in, int64_t reverse, ffi::ResultBuffer<ffi::F32> du, ffi::ResultBuffer<ffi::F32> ddt,
                        ffi::ResultBuffer<ffi::F32> dA, ffi::ResultBuffer<ffi::F32> dB,
                        ffi::ResultBuffer<ffi::F32> dC) {
   Dims s;
   if (auto e = CheckShapes(u, dt, A, B, C, &s); e.failure()) return e;
+  if (auto e = CheckLive(live, s); e.failure()) return e;
+  const int32_t* plive = live.typed_data();
   if (dy.element_count() != u.element_count()) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: dy must have u's shape");
   }
@@ -218,6 +236,14 @@ ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::B
   }
   const float* pst = starts_in.typed_data();
   ParallelRows(s.rows, 2 * L * DN, [&](int64_t r) {
+    if (!plive[r]) {
+      std::fill(gu + r * L * D, gu + (r + 1) * L * D, 0.f);
+      std::fill(gdt + r * L * D, gdt + (r + 1) * L * D, 0.f);
+      std::fill(gb + r * L * N, gb + (r + 1) * L * N, 0.f);
+      std::fill(gc + r * L * N, gc + (r + 1) * L * N, 0.f);
+      std::fill(ga + r * DN, ga + (r + 1) * DN, 0.f);
+      return;
+    }
     std::vector<float> buf(kChunk * DN), dec(kChunk * DN), h(DN, 0.f), carry(DN, 0.f);
     std::vector<float> dA_acc(DN, 0.f), acc(D), sgb(D), sqa(D);
     const float* starts = pst + r * chunks * DN;
@@ -265,6 +291,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanFwd, ScanFwdImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Attr<int64_t>("reverse")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
@@ -276,6 +303,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanBwd, ScanBwdImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Attr<int64_t>("reverse")
