@@ -2,8 +2,10 @@
 
     python experiments/kd_methods.py --workdir runs/kd --scale demo --seeds 3
     python experiments/kd_methods.py --workdir runs/kd --scale nuscenes --data-root /data/nuscenes --subset 0.2
+  python experiments/kd_methods.py --workdir runs/kd --scale demo --teacher-ckpt builtin:teacher_demo
 
-One teacher (seed 0) is trained, then student-d without KD and with every KD method
+One teacher (seed 0) is trained (or, with --teacher-ckpt, loaded: a checkpoint folder or `builtin:<name>`
+of `mambakd_jax/assets/`, which must have been trained on this run's model and data config), then student-d without KD and with every KD method
 (FitNet, Mimic, FG, SparseKD, PointDistiller, itKD, ours) for each seed; all on the same data
 subset. Writes `kd_methods.json` / `kd_methods.md` (mATE ... mAAE, mAP, NDS as mean ± std over
 seeds) into the workdir. Finished runs are cached in `<workdir>/<run>/seed<k>/result.json`, so an
@@ -33,6 +35,8 @@ def main(argv: Optional[List[str]] = None) -> int:
   common.add_common_args(p)
   p.add_argument("--student", default="student_d")
   p.add_argument("--methods", default=",".join(METHODS), help="comma list out of " + ",".join(METHODS))
+  p.add_argument("--teacher-ckpt", default="", help="use this teacher instead of training one: a folder "
+                 "with checkpoints/ and config.json, or builtin:<name>")
   a = p.parse_args(argv)
   methods = [m.strip() for m in a.methods.split(",") if m.strip()]
   bad = [m for m in methods if m not in METHODS]
@@ -44,8 +48,22 @@ def main(argv: Optional[List[str]] = None) -> int:
   data_dir = a.workdir   # the synthetic set is generated once into <workdir>/data
   t_cfg = common.configure("teacher", a)
   s_cfg = common.configure(a.student, a)
-  teacher_dir = os.path.join(a.workdir, "teacher", "seed0")
-  teacher = common.train_and_eval(t_cfg, teacher_dir, a, 0, data_dir)
+  if a.teacher_ckpt:
+    from mambakd_jax import pipeline
+    teacher_dir = a.teacher_ckpt
+    if teacher_dir.startswith(pipeline.BUILTIN):
+      teacher_dir = os.path.join(pipeline.ASSETS, teacher_dir[len(pipeline.BUILTIN):])
+    if not os.path.isfile(os.path.join(teacher_dir, "config.json")):
+      p.error(f"--teacher-ckpt {a.teacher_ckpt}: no config.json in {teacher_dir}")
+    diffs = pipeline.shipped_differences(pipeline.teacher_config(s_cfg), teacher_dir)
+    if diffs:
+      p.error(f"--teacher-ckpt {a.teacher_ckpt} was trained with another model / data config: {', '.join(diffs[:6])}")
+    teacher = common.cached(os.path.join(a.workdir, "teacher", "loaded"), lambda: dict(
+        common.evaluate_workdir(t_cfg, teacher_dir, data_dir, a.eval_samples), seed=0, config=t_cfg.name,
+        checkpoint=a.teacher_ckpt))
+  else:
+    teacher_dir = os.path.join(a.workdir, "teacher", "seed0")
+    teacher = common.train_and_eval(t_cfg, teacher_dir, a, 0, data_dir)
   results = {"teacher": [teacher]}
   results.update({m: [] for m in methods})
   for s in seeds:   # seed-major: an interrupted sweep leaves complete, paired seeds behind
