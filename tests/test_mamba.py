@@ -272,16 +272,11 @@ def test_value_errors(params):
     jax.eval_shape(block.apply, params, x, jnp.ones((2, 6), jnp.int32))
 
 
-@pytest.mark.parametrize("impl", ["jax", "native"])
 @pytest.mark.parametrize("anti_causal", [False, True])
-@pytest.mark.parametrize("length", [1, 3, 9, 70])
-def test_depthwise_conv1d_gradients_match_naive_loop(anti_causal, length, impl):
-  """Values and gradients (x, kernel, bias) of the JAX and the native CPU conv1d against a naive
-  numpy loop and its own hand-derived transpose, incl. sequences shorter than the kernel."""
-  from mambakd_jax.ops import scan_cpu
-  if impl == "native" and not scan_cpu.available():
-    pytest.skip(scan_cpu.unavailable_reason())
-  conv = mamba_lib.depthwise_conv1d if impl == "jax" else scan_cpu.depthwise_conv1d
+@pytest.mark.parametrize("length", [1, 3, 9])
+def test_depthwise_conv1d_gradients_match_naive_loop(anti_causal, length):
+  """Values and the custom VJP (x, kernel, bias) against a naive numpy loop and its own
+  hand-derived transpose, incl. sequences shorter than the kernel."""
   rng = np.random.default_rng(length)
   x = rng.standard_normal((2, length, 3))
   kernel = rng.standard_normal((4, 3))
@@ -309,10 +304,10 @@ def test_depthwise_conv1d_gradients_match_naive_loop(anti_causal, length, impl):
           dx[g, src] += w[g, t] * kernel[k]
           dk[k] += w[g, t] * x[g, src]
   db = w.sum(axis=(0, 1))
-  f = lambda x_, k_, b_: jnp.sum(jnp.asarray(w, jnp.float32) * conv(x_, k_, b_, anti_causal))
+  f = lambda x_, k_, b_: jnp.sum(jnp.asarray(w, jnp.float32) * mamba_lib.depthwise_conv1d(x_, k_, b_, anti_causal))
   args = [jnp.asarray(v, jnp.float32) for v in (x, kernel, bias)]
-  np.testing.assert_allclose(np.asarray(conv(*args, anti_causal)), naive(x, kernel, bias),
+  np.testing.assert_allclose(np.asarray(mamba_lib.depthwise_conv1d(*args, anti_causal)), naive(x, kernel, bias),
                              rtol=1e-5, atol=1e-5)
   got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
   for a, b in zip(got, (dx, dk, db)):
-    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5)

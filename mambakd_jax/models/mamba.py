@@ -143,21 +143,16 @@ def depthwise_conv1d(x: Array, kernel: Array, bias: Array, anti_causal: bool = F
 
 
 class DepthwiseConv1D(nn.Module):
-  """Depthwise Conv1d with bias; params kernel (K, C), bias (C,). native: float32 inputs run the
-  native CPU kernel (`ops/scan_cpu.depthwise_conv1d`, the same function)."""
+  """Depthwise Conv1d with bias; params kernel (K, C), bias (C,)."""
   features: int
   kernel_size: int
   anti_causal: bool = False
-  native: bool = False
 
   @nn.compact
   def __call__(self, x: Array) -> Array:
     bound = 1.0 / math.sqrt(self.kernel_size)  # fan_in = (C / groups) * K = K
     kernel = self.param("kernel", _uniform(bound), (self.kernel_size, self.features))
     bias = self.param("bias", _uniform(bound), (self.features,))
-    if self.native and x.dtype == jnp.float32:
-      from mambakd_jax.ops import scan_cpu
-      return scan_cpu.depthwise_conv1d(x, kernel.astype(x.dtype), bias.astype(x.dtype), self.anti_causal)
     return depthwise_conv1d(x, kernel.astype(x.dtype), bias.astype(x.dtype), self.anti_causal)
 
 
@@ -194,8 +189,7 @@ class MambaBlock(nn.Module):
     """One direction's scan inputs: u, delta (before softplus, bias included), B, C, A, D."""
     d_inner = self.expand * self.d_model
     dt_rank = dt_rank_of(self.d_model)
-    native = resolve_method(self.scan_method) == "native"
-    u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, native=native, name=f"conv1d{suffix}")(x_in)
+    u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, name=f"conv1d{suffix}")(x_in)
     u = jax.nn.silu(u)
     x_dbl = nn.Dense(dt_rank + 2 * self.d_state, use_bias=False, kernel_init=torch_linear_init(),
                      name=f"x_proj{suffix}")(u)

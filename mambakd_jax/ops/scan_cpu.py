@@ -1,5 +1,4 @@
-"""The selective-scan recurrence (and the Mamba block's depthwise conv1d) as native XLA:CPU kernels
-(XLA FFI), built on first use.
+"""The selective-scan recurrence as a native XLA:CPU kernel (XLA FFI), built on first use.
 
 `csrc/scan_cpu.cc` holds two FFI handlers: the forward recurrence (which also returns the state
 entering every chunk of 64 steps) and its adjoint (the same math as `scan._fused_bwd`, each
@@ -7,8 +6,6 @@ chunk's states and decays recomputed from its saved state). They keep one (d_inn
 state per row in cache for the whole sequence and split rows over threads, so a step costs a few
 vector instructions instead of a dozen XLA kernels. `selective_scan(..., method="native")` uses
 them for float32, and so does "auto" on CPU whenever the library builds (else "auto" is "fused").
-`depthwise_conv1d` (two more handlers) is the conv1d of `models.mamba` in one pass, whose gradient
-keeps only its input as a residual; MambaBlock uses it wherever its scan resolves to "native".
 
 The library is compiled once per source / compiler / CPU with the system C++ compiler
 (`$CXX`, else `c++`; jaxlib ships the FFI headers) into ~/.cache/mambakd_jax/native (or
@@ -32,14 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "depthwise_conv1d", "library_path"]
+__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "library_path"]
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "scan_cpu.cc")
 _FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=256", "-fno-math-errno", "-fno-trapping-math",
           "-std=c++17", "-shared",
           "-fPIC", "-pthread")
-_TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd",
-            "mambakd_conv1d_fwd": "MambakdConv1dFwd", "mambakd_conv1d_bwd": "MambakdConv1dBwd"}
+_TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd"}
 DIR_ENV = "MAMBAKD_NATIVE_DIR"
 DISABLE_ENV = "MAMBAKD_NO_NATIVE"   # "1": never build or use the native kernel
 
@@ -134,33 +130,3 @@ def core_bwd(u, dt, A, B, C, dy, starts, reverse: bool, live=None):
   outs = tuple(jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (u, dt, A, B, C))
   return jax.ffi.ffi_call("mambakd_scan_bwd", outs, vmap_method="sequential")(
       u, dt, A, B, C, _live(live, u.shape[0]), dy, starts, reverse=np.int64(bool(reverse)))
-
-
-def _conv1d_impl(x, kernel, bias, anti_causal: bool):
-  return jax.ffi.ffi_call("mambakd_conv1d_fwd", jax.ShapeDtypeStruct(x.shape, jnp.float32),
-                          vmap_method="sequential")(x, kernel, bias, anti_causal=np.int64(bool(anti_causal)))
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def depthwise_conv1d(x, kernel, bias, anti_causal: bool = False):
-  """`models.mamba.depthwise_conv1d` (x (R, L, C), kernel (K, C), bias (C,), float32) in one pass
-  over x; its gradient keeps only x as a residual (no shifted copies)."""
-  _require()
-  return _conv1d_impl(x, kernel, bias, anti_causal)
-
-
-def _conv1d_fwd(x, kernel, bias, anti_causal):
-  _require()
-  return _conv1d_impl(x, kernel, bias, anti_causal), (x, kernel)
-
-
-def _conv1d_bwd(anti_causal, res, g):
-  x, kernel = res
-  dx, dw = jax.ffi.ffi_call(
-      "mambakd_conv1d_bwd", (jax.ShapeDtypeStruct(x.shape, jnp.float32),
-                             jax.ShapeDtypeStruct((x.shape[0],) + kernel.shape, jnp.float32)),
-      vmap_method="sequential")(x, kernel, g, anti_causal=np.int64(bool(anti_causal)))
-  return dx, jnp.sum(dw, axis=0), jnp.sum(g, axis=(0, 1))
-
-
-depthwise_conv1d.defvjp(_conv1d_fwd, _conv1d_bwd)

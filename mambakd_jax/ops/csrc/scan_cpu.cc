@@ -1,5 +1,4 @@
-// Native XLA:CPU kernels of the Mamba block, as XLA FFI handlers: the selective-scan recurrence
-// (forward and backward) and the depthwise conv1d (forward and backward, at the end of this file).
+// Selective-scan recurrence for XLA:CPU, as two XLA FFI handlers (forward and backward).
 //
 // Per row r, channel d, state n (A, dt, u, B, C already prepared; the caller handles the delta
 // bias / softplus / mask, the D skip and the silu(z) gate):
@@ -283,78 +282,6 @@ ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::B
   return ffi::Error::Success();
 }
 
-
-// Depthwise conv1d over L with zero padding (the Mamba block's conv1d). x, out, g, dx (R, L, C);
-// w (K, C); bias (C,). With o_k = k - (K-1) (causal) or (K-1) - k (anti-causal):
-//   out[t] = bias + sum_k w[k] x[t + o_k];  dx[s] = sum_k w[k] g[s - o_k];
-//   dw[k] = sum_t g[t] x[t + o_k] (per row here, (R, K, C); the caller sums the rows).
-inline int64_t ConvOffset(int64_t k, int64_t K, bool anti) { return anti ? (K - 1) - k : k - (K - 1); }
-
-ffi::Error Conv1dFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Buffer<ffi::F32> bias,
-                         int64_t anti_causal, ffi::ResultBuffer<ffi::F32> out) {
-  auto dx = x.dimensions(), dw = w.dimensions();
-  if (dx.size() != 3 || dw.size() != 2 || dw[1] != dx[2] || bias.element_count() != dx[2]) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "conv1d_cpu: x (R, L, C), w (K, C), bias (C,)");
-  }
-  const int64_t R = dx[0], L = dx[1], C = dx[2], K = dw[0];
-  const float *px = x.typed_data(), *pw = w.typed_data(), *pb = bias.typed_data();
-  float* po = out->typed_data();
-  const bool anti = anti_causal != 0;
-  ParallelRows(R, L * C * K, [&](int64_t r) {
-    const float* xr = px + r * L * C;
-    float* orow = po + r * L * C;
-    for (int64_t t = 0; t < L; ++t) {
-      float* __restrict o = orow + t * C;
-      for (int64_t c = 0; c < C; ++c) o[c] = pb[c];
-      for (int64_t k = 0; k < K; ++k) {
-        const int64_t s = t + ConvOffset(k, K, anti);
-        if (s < 0 || s >= L) continue;
-        const float* __restrict xs = xr + s * C;
-        const float* __restrict wk = pw + k * C;
-        for (int64_t c = 0; c < C; ++c) o[c] += wk[c] * xs[c];
-      }
-    }
-  });
-  return ffi::Error::Success();
-}
-
-ffi::Error Conv1dBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w, ffi::Buffer<ffi::F32> g,
-                         int64_t anti_causal, ffi::ResultBuffer<ffi::F32> dx_out,
-                         ffi::ResultBuffer<ffi::F32> dw_out) {
-  auto dx = x.dimensions(), dw = w.dimensions();
-  if (dx.size() != 3 || dw.size() != 2 || dw[1] != dx[2] || g.element_count() != x.element_count()) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "conv1d_cpu: x, g (R, L, C), w (K, C)");
-  }
-  const int64_t R = dx[0], L = dx[1], C = dx[2], K = dw[0];
-  const float *px = x.typed_data(), *pw = w.typed_data(), *pg = g.typed_data();
-  float *pdx = dx_out->typed_data(), *pdw = dw_out->typed_data();
-  const bool anti = anti_causal != 0;
-  ParallelRows(R, 2 * L * C * K, [&](int64_t r) {
-    const float* xr = px + r * L * C;
-    const float* gr = pg + r * L * C;
-    float* dxr = pdx + r * L * C;
-    float* dwr = pdw + r * K * C;
-    std::fill(dwr, dwr + K * C, 0.f);
-    for (int64_t s = 0; s < L; ++s) {
-      float* __restrict d = dxr + s * C;
-      for (int64_t c = 0; c < C; ++c) d[c] = 0.f;
-      for (int64_t k = 0; k < K; ++k) {
-        const int64_t t = s - ConvOffset(k, K, anti);   // the output that read x[s] through tap k
-        if (t < 0 || t >= L) continue;
-        const float* __restrict gt = gr + t * C;
-        const float* __restrict wk = pw + k * C;
-        const float* __restrict xs = xr + s * C;
-        float* __restrict dwk = dwr + k * C;
-        for (int64_t c = 0; c < C; ++c) {
-          d[c] += wk[c] * gt[c];
-          dwk[c] += gt[c] * xs[c];
-        }
-      }
-    }
-  });
-  return ffi::Error::Success();
-}
-
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanFwd, ScanFwdImpl,
@@ -383,22 +310,5 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanBwd, ScanBwdImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdConv1dFwd, Conv1dFwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("anti_causal")
-                                  .Ret<ffi::Buffer<ffi::F32>>());
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdConv1dBwd, Conv1dBwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Attr<int64_t>("anti_causal")
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>());
