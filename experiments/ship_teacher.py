@@ -2,7 +2,7 @@
 
     # 1. train the demo teacher from seed 0 on the main job's default synthetic data
     python -m mambakd_jax.main --config configs/teacher.py --mode train --workdir runs/teacher_demo \
-        --config.train.steps=160 --config.train.eval_every_epochs=1000 --config.train.ckpt_every_steps=20
+        --config.train.steps=400 --config.train.eval_every_epochs=1000 --config.train.ckpt_every_steps=20
     # 2. ship its variables (no optimizer state) and record its validation metrics
     python experiments/ship_teacher.py --workdir runs/teacher_demo/train --out mambakd_jax/assets/teacher_demo
 

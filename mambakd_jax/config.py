@@ -421,7 +421,7 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
     c.eval.latency_warmup = 1
   if scale == "demo":
     c.teacher.ckpt = "builtin:teacher_demo"   # trained by the recipe below (README "What the main job does")
-    c.teacher.train_steps = 160     # the recipe of the shipped demo teacher (experiments/ship_teacher.py)
+    c.teacher.train_steps = 400     # the recipe of the shipped demo teacher (experiments/ship_teacher.py)
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
   c.model.pruning.width_3db = width_3db

@@ -49,7 +49,8 @@ def test_shipped_teacher_recorded_validation_map(tmp_path):
   n = int(rec["check"]["max_samples"])
   m = pipeline.evaluate(cfg, variables, val_ds, max_samples=n)
   assert m["num_samples"] == n
-  assert rec["check"]["mAP"] >= 0.05     # the teacher detects (an untrained one scores ~0)
+  assert rec["check"]["mAP"] >= 0.20     # the teacher detects (an untrained one scores ~0)
+  assert rec["val"]["mAP"] >= 0.20
   # Another CPU may round the forward differently, which can move a detection across a threshold.
   assert abs(m["mAP"] - rec["check"]["mAP"]) <= 0.01, (m["mAP"], rec["check"])
 
