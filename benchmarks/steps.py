@@ -20,7 +20,7 @@ compiled (lazily, as in training) and the step time is the mean over the batches
 
 --profile DIR: after timing, each child traces 2 more runs of its step (jax.profiler, perfetto
 trace and HLO under DIR/<step>_<variant>) and prints where the op time went, by op kind and by
-the Python source line of each op.
+the module path / jax primitive of each op.
 
 Roofline: FLOPs and bytes accessed of each compiled step from XLA's cost analysis, the achieved
 GFLOP/s and GB/s, next to this machine's measured f32 matmul peak and copy bandwidth (both measured
@@ -241,7 +241,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
     last = next(iter(rungs.values()))["compiled"]
     parts = [last.t, last.k] if isinstance(last, _ComposedCompiled) else [last]
     os.makedirs(out, exist_ok=True)
-    for i, part in enumerate(parts):  # op name -> source line, for reading the trace
+    for i, part in enumerate(parts):  # op name -> module path, for reading the trace
       with open(os.path.join(out, f"hlo_{i}.txt"), "w") as f:
         f.write(part.as_text())
     with jax.profiler.trace(out, create_perfetto_trace=True):

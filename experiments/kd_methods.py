@@ -50,9 +50,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   s_cfg = common.configure(a.student, a)
   if a.teacher_ckpt:
     from mambakd_jax import pipeline
-    teacher_dir = a.teacher_ckpt
-    if teacher_dir.startswith(pipeline.BUILTIN):
-      teacher_dir = os.path.join(pipeline.ASSETS, teacher_dir[len(pipeline.BUILTIN):])
+    teacher_dir = pipeline.builtin_path(a.teacher_ckpt)
     if not os.path.isfile(os.path.join(teacher_dir, "config.json")):
       p.error(f"--teacher-ckpt {a.teacher_ckpt}: no config.json in {teacher_dir}")
     diffs = pipeline.shipped_differences(pipeline.teacher_config(s_cfg), teacher_dir)

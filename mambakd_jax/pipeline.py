@@ -355,6 +355,11 @@ ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 _SHIP_IGNORED = ("data.root", "data.num_workers", "data.capacity_buckets")
 
 
+def builtin_path(ckpt: str) -> str:
+  """The folder a `builtin:<name>` teacher name stands for (`mambakd_jax/assets/<name>`); other values as given."""
+  return os.path.join(ASSETS, ckpt[len(BUILTIN):]) if ckpt.startswith(BUILTIN) else ckpt
+
+
 def shipped_differences(t_cfg, ckpt_dir: str) -> list:
   """The model / data config keys whose values differ between `t_cfg` and the config a shipped
   checkpoint was trained with (`<ckpt_dir>/config.json`): [] when it is the same teacher on the
@@ -375,7 +380,7 @@ def teacher_stage(config, workdir: str, train_ds, val_ds) -> TeacherStage:
   t_dir = os.path.join(workdir, "teacher")
   ckpt = str(config.teacher.ckpt)
   if ckpt.startswith(BUILTIN):
-    ckpt = os.path.join(ASSETS, ckpt[len(BUILTIN):])
+    ckpt = builtin_path(ckpt)
     if not os.path.isdir(os.path.join(ckpt, "checkpoints")):
       warnings.warn(f"{config.teacher.ckpt} is not in this installation ({ckpt}): training the teacher instead")
       ckpt = ""

@@ -403,14 +403,13 @@ def num_row_slabs(batch: int, masked: bool) -> int:
   return 1 if not masked else max(1, min(_MAX_SLABS, int(batch) // _SLAB_MIN_ROWS))
 
 
-def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
-                                full=_fused_full):
+def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse):
   """`_fused_full` over row slabs, skipping slabs whose rows are all masked (their output is 0,
   exactly what the full scan gives there; gradients through skipped slabs are 0 too)."""
   b, length, d = u.shape
-  k = 1 if full is _native_full else num_row_slabs(b, keep is not None)  # native: skips per row
+  k = num_row_slabs(b, keep is not None)
   if k == 1:
-    return full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
+    return _fused_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse,
                        fused_chunk(b, length, A.shape[-1], d))
   rows = -(-b // k)
   pad = rows * k - b
@@ -431,7 +430,7 @@ def _fused_skipping_empty_slabs(u, delta, A, B, C, D, z, delta_bias, keep, softp
     a = x["A"] if per_row_a else A
 
     def run(_):
-      return full(x["u"], x["delta"], a, x["B"], x["C"], D, x["z"], delta_bias, x["keep"],
+      return _fused_full(x["u"], x["delta"], a, x["B"], x["C"], D, x["z"], delta_bias, x["keep"],
                          softplus, reverse, chunk)
 
     return jax.lax.cond(jnp.any(x["keep"] > 0), run, lambda _: jnp.zeros_like(x["u"]), None)
@@ -496,9 +495,10 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
   cast = lambda x: None if x is None else x.astype(cdt)
   if method in ("fused", "native"):
     keep = None if mask is None else mask.astype(cdt)
-    y = _fused_skipping_empty_slabs(cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z),
-                                    cast(delta_bias), keep, bool(delta_softplus), bool(reverse),
-                                    full=_native_full if method == "native" else _fused_full)
+    args = (cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z), cast(delta_bias), keep,
+            bool(delta_softplus), bool(reverse))
+    # native skips fully masked rows itself (its chunk argument is unused); fused runs row slabs
+    y = _native_full(*args, 0) if method == "native" else _fused_skipping_empty_slabs(*args)
     return y.astype(u.dtype)
   dt = _prep_dt(cast(delta), cast(delta_bias), mask, bool(delta_softplus))
   uc, a, bc, cc = cast(u), cast(A), cast(B), cast(C)
