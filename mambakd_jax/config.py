@@ -52,6 +52,8 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
   d.train_split = "train"
   d.val_split = "val"
   d.subset = 1.0                  # fraction of the training samples (the paper's 20% runs: 0.2)
+  d.labelled_fraction = 1.0       # fraction of those whose labels are kept; the rest train only through KD
+                                  #   (with distill.box_source teacher / union); data/pipeline.py
   d.class_names = list(NUSCENES_CLASSES)
   d.num_point_features = 5        # x, y, z, intensity, time lag
   d.max_sweeps = 10

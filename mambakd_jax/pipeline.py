@@ -352,7 +352,10 @@ class TeacherStage(NamedTuple):
 BUILTIN = "builtin:"
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 # Config keys that do not change what a shipped teacher was trained on or how it computes.
-_SHIP_IGNORED = ("data.root", "data.num_workers", "data.capacity_buckets")
+# Not a teacher's compatibility: paths, parallelism, padding, and which training frames (and labels)
+# the student sees (a teacher trained on more frames or labels is still the same detector on the same data).
+_SHIP_IGNORED = ("data.root", "data.num_workers", "data.capacity_buckets", "data.subset",
+                 "data.labelled_fraction")
 
 
 def builtin_path(ckpt: str) -> str:
@@ -363,11 +366,11 @@ def builtin_path(ckpt: str) -> str:
 def shipped_differences(t_cfg, ckpt_dir: str) -> list:
   """The model / data config keys whose values differ between `t_cfg` and the config a shipped
   checkpoint was trained with (`<ckpt_dir>/config.json`): [] when it is the same teacher on the
-  same data."""
+  same data. A key only one side has comes from another code version and is not compared (as on resume)."""
   with open(os.path.join(ckpt_dir, "config.json")) as f:
     old = loop.run_signature(json.load(f), ("model", "data"))["values"]
   new = loop.run_signature(t_cfg, ("model", "data"))["values"]
-  keys = sorted(set(old) | set(new))
+  keys = sorted(set(old) & set(new))
   return [k for k in keys if not k.startswith(_SHIP_IGNORED) and old.get(k) != new.get(k)]
 
 

@@ -108,6 +108,33 @@ def test_loss_hand_case():
   np.testing.assert_allclose(float(total), float(m["loss_hm"] + m["loss_loc"]), rtol=1e-6)
 
 
+def test_unlabelled_frame_adds_no_loss():
+  """(frame A, frame X with labelled=False and no boxes) has frame A's one-frame loss."""
+  head = _head()
+  gt, lab, mask = _gt()
+  k = head.num_classes
+  rng = np.random.default_rng(5)
+
+  def out(b):
+    return HeadOutput(heatmap=jnp.asarray(rng.normal(size=(b, 16, 16, k)), jnp.float32),
+                      query_logits=jnp.zeros((b, 4, k)), query_boxes=jnp.zeros((b, 4, 10)),
+                      query_iou=jnp.zeros((b, 4)), query_index=jnp.zeros((b, 4), jnp.int32),
+                      query_label=jnp.zeros((b, 4), jnp.int32), query_score=jnp.zeros((b, 4)),
+                      dense_boxes=jnp.asarray(rng.normal(size=(b, 16, 16, 10)), jnp.float32))
+  a, x = out(1), out(1)
+  both = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), a, x)
+  one = {"gt_boxes": gt[None], "gt_labels": lab[None], "gt_mask": mask[None]}
+  two = {"gt_boxes": np.stack([gt, np.zeros_like(gt)]), "gt_labels": np.stack([lab, np.full(len(lab), -1, np.int32)]),
+         "gt_mask": np.stack([mask, np.zeros_like(mask)]), "labelled": np.array([True, False])}
+  ref_total, ref = jax.jit(head.loss)(a, one)
+  total, m = jax.jit(head.loss)(both, two)
+  for key in ("loss_hm", "loss_loc", "num_pos"):
+    np.testing.assert_allclose(float(m[key]), float(ref[key]), rtol=1e-5, err_msg=key)
+  np.testing.assert_allclose(float(total), float(ref_total), rtol=1e-5)
+  two["labelled"] = np.array([True, True])
+  assert float(jax.jit(head.loss)(both, two)[0]) > float(ref_total) + 1e-3
+
+
 def test_forward_shapes_and_topk():
   cfg = make_config("tiny")
   cfg.model.head.type = "center"

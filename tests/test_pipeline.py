@@ -156,6 +156,50 @@ def test_subset_fraction(cfg, workdir):
   assert len(ds) == 4 and len(set(ds.tokens)) == 4
 
 
+def test_labelled_fraction(cfg, workdir, train_ds):
+  """labelled_fraction=0.5 keeps the labels of exactly the frames subset=0.5 trains on; the others
+  have no boxes, no GT sampling, and batch rows with labelled=False. The GT database holds objects
+  of the labelled frames only."""
+  c = make_config("tiny")
+  c.data.synthetic = cfg.data.synthetic
+  c.data.augment.sample_groups = {k: 4 for k in c.data.augment.sample_groups}
+  c.data.augment.min_points_in_gt = 1
+  c.data.labelled_fraction = 0.5
+  ds = pipeline.make_dataset(c, "train", True, workdir=workdir, total_epochs=10, progress=False)
+  c2 = make_config("tiny")
+  c2.data.synthetic = cfg.data.synthetic
+  c2.data.augment = c.data.augment
+  c2.data.subset = 0.5
+  half = pipeline.make_dataset(c2, "train", True, workdir=workdir, progress=False)
+  c3 = make_config("tiny")
+  c3.data.synthetic = cfg.data.synthetic
+  c3.data.augment = c.data.augment
+  full = pipeline.make_dataset(c3, "train", True, workdir=workdir, progress=False)
+  n_db = lambda d: sum(len(v["boxes"]) for v in d.sampler.db.values())
+  assert n_db(ds) == n_db(half) < n_db(full)
+  assert len(ds) == len(train_ds) == 8
+  labelled = [t for i, t in enumerate(ds.tokens) if ds.is_labelled(i)]
+  assert labelled == half.tokens
+  for i in range(len(ds)):
+    plain = train_ds.load_sample(i, 0, augment=False)
+    mine = ds.load_sample(i, 0, augment=False)
+    np.testing.assert_array_equal(mine["points"], plain["points"])
+    if ds.is_labelled(i):
+      np.testing.assert_array_equal(mine["gt_boxes"], plain["gt_boxes"])
+    else:
+      assert len(plain["gt_boxes"]) > 0 and len(mine["gt_boxes"]) == 0
+      assert len(ds.load_sample(i, 0)["gt_boxes"]) == 0        # no GT sampling on it either
+  b = ds.get_batch(list(range(len(ds))), 0)
+  check_batch(b)
+  want = np.array([ds.is_labelled(i) for i in range(len(ds))])
+  np.testing.assert_array_equal(b["labelled"], want)
+  assert not b["gt_mask"][~want].any() and b["gt_mask"][want].any()
+  assert "labelled" not in train_ds.get_batch([0, 1], 0)      # the default adds no key
+  c.data.labelled_fraction = 0.0
+  with pytest.raises(ValueError, match="labelled_fraction"):
+    pipeline.make_dataset(c, "train", True, workdir=workdir, progress=False)
+
+
 def test_bad_config(cfg, workdir):
   c = make_config("tiny")
   c.data.synthetic = cfg.data.synthetic

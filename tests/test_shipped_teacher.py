@@ -36,6 +36,10 @@ def test_changed_data_trains_the_teacher_instead():
   t_cfg = pipeline.teacher_config(cfg)
   t_cfg.data.synthetic.scenes = int(t_cfg.data.synthetic.scenes) + 1
   assert pipeline.shipped_differences(t_cfg, SHIPPED) == ["data.synthetic.scenes"]
+  # Fewer training frames or labels for the student do not make the teacher another one.
+  t_cfg = pipeline.teacher_config(cfg)
+  t_cfg.data.subset, t_cfg.data.labelled_fraction = 0.5, 0.5
+  assert pipeline.shipped_differences(t_cfg, SHIPPED) == []
 
 
 @needs_shipped

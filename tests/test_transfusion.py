@@ -227,6 +227,33 @@ def test_assignment_and_loss_terms_hand_case():
                              rtol=1e-5)
 
 
+def test_unlabelled_frame_adds_no_loss():
+  """A batch of (frame A, any frame X with labelled=False and no boxes) has frame A's one-frame loss:
+  X's negatives are unknown, so it must not count as background."""
+  head = _head()
+  gt = np.zeros((3, 9), np.float32)
+  gt[0] = [1.3, 2.1, -1, 4, 1.8, 1.5, 0.3, 1.0, 0]
+  gt[1] = [-3.1, -2.2, -0.8, 0.8, 0.7, 1.7, -1.0, 0, 0]
+  lab = np.array([0, 8, -1], np.int32)
+  mask = np.array([True, True, False])
+  a = _fake_output(head, gt, lab)
+  rng = np.random.default_rng(3)
+  a = a.replace(heatmap=jnp.asarray(rng.normal(size=a.heatmap.shape), jnp.float32))
+  x = jax.tree.map(lambda v: jnp.asarray(rng.normal(size=v.shape), v.dtype) if v.dtype == jnp.float32 else v, a)
+  both = jax.tree.map(lambda u, v: jnp.concatenate([u, v]), a, x)
+  one = {"gt_boxes": gt[None], "gt_labels": lab[None], "gt_mask": mask[None]}
+  two = {"gt_boxes": np.stack([gt, np.zeros_like(gt)]), "gt_labels": np.stack([lab, np.full(3, -1, np.int32)]),
+         "gt_mask": np.stack([mask, np.zeros(3, bool)]), "labelled": np.array([True, False])}
+  ref_total, ref = jax.jit(head.loss)(a, one)
+  total, m = jax.jit(head.loss)(both, two)
+  for k in ("loss_hm", "loss_cls", "loss_bbox", "loss_iou", "num_pos"):
+    np.testing.assert_allclose(float(m[k]), float(ref[k]), rtol=1e-5, atol=1e-7, err_msg=k)
+  np.testing.assert_allclose(float(total), float(ref_total), rtol=1e-5)
+  # Marked labelled, the same empty frame is background and raises the loss.
+  two["labelled"] = np.array([True, True])
+  assert float(jax.jit(head.loss)(both, two)[0]) > float(ref_total) + 1e-3
+
+
 def test_decode_scores_range_and_class_nms():
   head = _head()
   k = head.num_classes

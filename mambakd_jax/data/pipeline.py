@@ -11,7 +11,10 @@ One seed rule. The training order is StepSampler's: epoch e is `default_rng([tra
 for a given config and dataroot a batch depends only on the step, never on worker count, timing or
 which process loads which rows. Evaluation (`eval_iterator`) goes in order, unaugmented, its
 subsampling seeded with `default_rng([data.seed, 104729, i])`; `config.data.subset` picks its
-training subset with `default_rng([data.seed, 31337])`. Points are cropped to the half-open
+training subset with `default_rng([data.seed, 31337])`, and `config.data.labelled_fraction` the frames of
+that subset whose labels are kept by the same rule (so `subset=f` trains on exactly the labelled frames
+of `labelled_fraction=f`); an unlabelled frame has no boxes, no GT sampling and is not in the GT
+database, and its batch row says `labelled=False`. Points are cropped to the half-open
 point-cloud range; clouds over P = max_points are subsampled without replacement; boxes are kept
 when their centre lies inside the xy range and beyond M = max_boxes the first M are kept.
 Prepared infos and the GT database are cached in `<workdir>/cache`.
@@ -39,7 +42,7 @@ from mambakd_jax.data import gt_database as gtdb
 from mambakd_jax.data import nuscenes as nu
 from mambakd_jax.data import synthetic
 from mambakd_jax.data.voxelize import voxelize
-from mambakd_jax.ops.batch_spec import BATCH_KEYS
+from mambakd_jax.ops.batch_spec import BATCH_KEYS, OPTIONAL_KEYS
 
 _EVAL_SALT = 104729
 
@@ -125,11 +128,15 @@ class Dataset:
     frac = float(data_cfg.subset)
     if not 0.0 < frac <= 1.0:
       raise ValueError(f"config.data.subset={frac} must be in (0, 1]")
-    if train and frac < 1.0:
-      k = max(1, int(round(frac * n)))
-      self.indices = np.sort(np.random.default_rng([self.seed, 31337]).choice(n, k, replace=False))
-    else:
-      self.indices = np.arange(n)
+    self.indices = seeded_fraction(n, frac, self.seed) if train else np.arange(n)
+    lab = float(getattr(data_cfg, "labelled_fraction", 1.0))
+    if not 0.0 < lab <= 1.0:
+      raise ValueError(f"config.data.labelled_fraction={lab} must be in (0, 1]")
+    # Per position of `indices`: the frame's labels are kept (None: every frame, no `labelled` key).
+    self.labelled: Optional[np.ndarray] = None
+    if train and lab < 1.0:
+      self.labelled = np.zeros(len(self.indices), bool)
+      self.labelled[seeded_fraction(len(self.indices), lab, self.seed)] = True
     self.tokens = [infos[i]["token"] for i in self.indices]
     self.sampler: Optional[aug.GTSampler] = None
     a = data_cfg.augment
@@ -149,6 +156,10 @@ class Dataset:
   def info(self, i: int) -> Dict:
     return self.infos[int(self.indices[i])]
 
+  def is_labelled(self, i: int) -> bool:
+    """Whether sample i's labels are kept (config.data.labelled_fraction)."""
+    return self.labelled is None or bool(self.labelled[i])
+
   def _raw(self, info: Dict) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     if self.is_custom:
       p4 = custom_fmt.load_custom_points(info["lidar_path"])
@@ -164,12 +175,13 @@ class Dataset:
     if self.cfg.name == "custom" and os.path.isfile(world_p):   # a regenerated world: a new key
       with open(world_p) as f:
         meta = json.load(f)
-    key = hashlib.md5(json.dumps([self.tokens, self.max_sweeps, self.class_names, self.dataroot,
+    tokens = [t for i, t in enumerate(self.tokens) if self.is_labelled(i)]
+    key = hashlib.md5(json.dumps([tokens, self.max_sweeps, self.class_names, self.dataroot,
                                   self.cfg.name, meta]).encode()).hexdigest()[:12]
     path = os.path.join(self.workdir, "cache", f"gtdb_{self.split}_{key}.npz")
     if os.path.isfile(path):
       return gtdb.load_gt_database(path)
-    sub = [self.infos[i] for i in self.indices]
+    sub = [self.info(i) for i in range(len(self)) if self.is_labelled(i)]
     db = gtdb.build_gt_database(sub, lambda inf: self._raw(inf)[0],
                                 lambda inf: self._raw_gt(inf), self.class_names, progress)
     gtdb.save_gt_database(path, db)
@@ -186,18 +198,24 @@ class Dataset:
       raise IndexError(f"sample index {i} out of range [0, {len(self)})")
     info = self.info(i)
     pts, boxes, labels = self._raw(info)
+    labelled = self.is_labelled(i)
+    if not labelled:
+      boxes, labels = boxes[:0], labels[:0]
     rng = np.random.default_rng([self.seed, int(epoch), int(i)])
     do_aug = self.train if augment is None else bool(augment)
     a = self.cfg.augment
     if do_aug and a.enabled:
-      if self.sampler is not None and aug.gt_sampling_enabled(epoch, self.total_epochs,
+      if labelled and self.sampler is not None and aug.gt_sampling_enabled(epoch, self.total_epochs,
                                                               int(a.fade_epochs)):
         pts, boxes, labels = self.sampler(pts, boxes, labels, rng)
       pts, boxes = aug.global_augment(pts, boxes, rng, flip=tuple(a.flip),
                                       rotation=tuple(a.rotation), scaling=tuple(a.scaling),
                                       translate_std=tuple(a.translate_std))
-    return {"points": pts[:, :self.F].astype(np.float32), "gt_boxes": boxes.astype(np.float32),
-            "gt_labels": labels.astype(np.int32), "token": info["token"], "rng": rng}
+    out = {"points": pts[:, :self.F].astype(np.float32), "gt_boxes": boxes.astype(np.float32),
+           "gt_labels": labels.astype(np.int32), "token": info["token"], "rng": rng}
+    if self.labelled is not None:
+      out["labelled"] = labelled
+    return out
 
   def __getitem__(self, i: int) -> Dict[str, Any]:
     s = self.load_sample(i, 0, augment=False)
@@ -242,6 +260,8 @@ class Dataset:
     out["gt_boxes"][:k] = boxes
     out["gt_labels"][:k] = labels
     out["gt_mask"][:k] = True
+    if "labelled" in sample:
+      out["labelled"] = np.asarray(bool(sample["labelled"]))
     return out
 
   def get_item(self, i: int, epoch: int = 0, augment: Optional[bool] = None) -> Dict[str, np.ndarray]:
@@ -278,7 +298,7 @@ class Dataset:
     """Static-shape samples -> one batch, cut to its capacity bucket (data/buckets.py): per batch
     when training; for an evaluation split one rung for the whole split (the smallest that holds
     its largest sample), so evaluating compiles one shape."""
-    batch = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
+    batch = stack_items(items)
     if self._ladders is not None:
       batch = buckets.bucket_batch(batch, *(self._ladders if self.train else self._split_ladders()))
     return batch
@@ -325,6 +345,21 @@ class Dataset:
     finally:
       if pool is not None:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def seeded_fraction(n: int, frac: float, seed: int) -> np.ndarray:
+  """Sorted positions of round(frac * n) (at least 1) of n items, drawn with default_rng([seed, 31337]);
+  all of them when frac >= 1. The rule of config.data.subset and config.data.labelled_fraction."""
+  if frac >= 1.0:
+    return np.arange(n)
+  k = max(1, int(round(frac * n)))
+  return np.sort(np.random.default_rng([seed, 31337]).choice(n, k, replace=False))
+
+
+def stack_items(items: Sequence[Dict[str, np.ndarray]]) -> Dict[str, np.ndarray]:
+  """Static-shape samples -> one uncut batch: BATCH_KEYS, and each OPTIONAL_KEYS key every sample has."""
+  keys = list(BATCH_KEYS) + [k for k in OPTIONAL_KEYS if all(k in it for it in items)]
+  return {k: np.stack([it[k] for it in items]) for k in keys}
 
 
 def _infos_cache(workdir: str, tag: Dict[str, Any], build) -> List[Dict]:

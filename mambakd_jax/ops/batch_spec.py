@@ -22,6 +22,13 @@ BATCH_KEYS = (
     "gt_mask",       # (B, M) bool
 )
 
+# Keys a batch may carry; absent means the default.
+OPTIONAL_KEYS = (
+    "labelled",      # (B,) bool: the frame's labels are known (default: every frame). An unlabelled
+                     # frame has no GT boxes and adds nothing to the detection loss; KD still sees it
+                     # (config.data.labelled_fraction, config.distill.box_source).
+)
+
 
 def check_batch(batch: Dict[str, Any]) -> None:
   """Raises ValueError naming the first missing key or inconsistent shape."""
@@ -35,6 +42,8 @@ def check_batch(batch: Dict[str, Any]) -> None:
       "point_mask": (b, p), "point_voxel": (b, p), "voxel_coords": (b, v, 3),
       "voxel_mask": (b, v), "gt_boxes": (b, m, 9), "gt_labels": (b, m), "gt_mask": (b, m),
   }
+  if "labelled" in batch:
+    expect["labelled"] = (b,)
   for k, shape in expect.items():
     if tuple(np.shape(batch[k])) != shape:
       raise ValueError(f"batch[{k!r}] has shape {tuple(np.shape(batch[k]))}, expected {shape}")

@@ -217,7 +217,7 @@ class StepSampler:
     if ladders is None or not hasattr(self.dataset, "get_item"):
       return epoch, self.dataset.get_batch(local, epoch, rng)
     from mambakd_jax.data import buckets  # pylint: disable=g-import-not-at-top
-    from mambakd_jax.data.batch import BATCH_KEYS  # pylint: disable=g-import-not-at-top
+    from mambakd_jax.data.pipeline import stack_items  # pylint: disable=g-import-not-at-top
     workers = int(getattr(getattr(self.dataset, "cfg", None), "num_workers", 0) or 0)
     if workers > 1 and len(local) > 1:
       if self._item_pool is None:
@@ -225,7 +225,7 @@ class StepSampler:
       items = list(self._item_pool.map(lambda i: self.dataset.get_item(int(i), epoch), local))
     else:
       items = [self.dataset.get_item(int(i), epoch) for i in local]
-    full = {k: np.stack([it[k] for it in items]) for k in BATCH_KEYS}
+    full = stack_items(items)
     own = buckets.bucket_batch(full, *ladders)   # the rung this share alone needs
     shape = (own["voxel_coords"].shape[1], own["points"].shape[1])
     rung = next((i for i, vp in enumerate(zip(*ladders)) if tuple(vp) == shape), len(ladders[0]) - 1)

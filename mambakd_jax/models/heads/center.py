@@ -135,7 +135,8 @@ class CenterHead(nn.Module):
 
   def loss(self, head_out: HeadOutput, batch: Mapping[str, jax.Array]) -> Tuple[jax.Array, Dict[str, jax.Array]]:
     """Total loss and its terms: loss_hm (CornerNet focal / #peaks), loss_loc (masked L1 at GT centres,
-    per-channel mean over objects, x code_weights, summed, x loc weight)."""
+    per-channel mean over objects, x code_weights, summed, x loc weight). A frame with
+    `batch["labelled"]` False has no GT boxes and no term (`common.frame_weights`)."""
     if head_out.dense_boxes is None:
       raise ValueError("CenterHead.loss needs head_out.dense_boxes (the dense regression maps)")
     gt_boxes = jnp.asarray(batch["gt_boxes"], jnp.float32)
@@ -146,6 +147,7 @@ class CenterHead(nn.Module):
     hm_t, ind, reg_t, valid = jax.vmap(lambda gb, gl, gm: self.targets(gb, gl, gm, (h, w)))(
         gt_boxes, gt_labels, gt_mask)
     hm_l = common.gaussian_focal_loss(head_out.heatmap.astype(jnp.float32), hm_t)
+    hm_l = hm_l * common.frame_weights(batch, b)[:, None, None, None]
     n_peaks = jnp.maximum(jnp.sum((hm_t >= 1.0).astype(jnp.float32)), 1.0)
     loss_hm = jnp.sum(hm_l) / n_peaks
     dense = head_out.dense_boxes.astype(jnp.float32).reshape(b, h * w, 10)

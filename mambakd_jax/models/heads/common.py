@@ -31,6 +31,14 @@ def clamp_sigmoid(x: jax.Array, eps: float = 1e-4) -> jax.Array:
   return jnp.clip(jax.nn.sigmoid(x), eps, 1.0 - eps)
 
 
+def frame_weights(batch, b: int) -> jax.Array:
+  """(B,) float32: 1 for a frame whose labels are known, 0 for one marked `labelled=False` (its
+  negatives are unknown, so it adds nothing to the detection loss). Every frame without the key."""
+  if "labelled" not in batch:
+    return jnp.ones((b,), jnp.float32)
+  return jnp.asarray(batch["labelled"]).astype(jnp.float32).reshape(b)
+
+
 def gaussian_focal_loss(logits: jax.Array, target: jax.Array, mask=None, alpha: float = 2.0,
                         gamma: float = 4.0, eps: float = 1e-12) -> jax.Array:
   """Element-wise CornerNet/Gaussian focal loss on a clamped sigmoid (same shape as logits).

@@ -271,6 +271,7 @@ class TransFusionHead(nn.Module):
   def loss(self, head_out: HeadOutput, batch: Mapping[str, jax.Array]) -> Tuple[jax.Array, Dict[str, jax.Array]]:
     """Total loss and a dict of every (weighted) term; jittable.
 
+    A frame with `batch["labelled"]` False has no GT boxes and no term (`common.frame_weights`).
     Terms: loss_hm (Gaussian focal / #peaks), loss_cls (sigmoid focal / #pos), loss_bbox (L1 on codes
     x code_weights / #pos), loss_iou (L1 of iou pred vs 2 IoU3D - 1 over positives with IoU > 0).
     """
@@ -281,7 +282,8 @@ class TransFusionHead(nn.Module):
     b, h, w, k_cls = head_out.heatmap.shape
     # Dense heatmap.
     hm_t = jax.vmap(lambda gb, gl, gm: self.heatmap_targets(gb, gl, gm, (h, w)))(gt_boxes, gt_labels, gt_mask)
-    hm_l = common.gaussian_focal_loss(head_out.heatmap.astype(jnp.float32), hm_t)
+    fw = common.frame_weights(batch, b)
+    hm_l = common.gaussian_focal_loss(head_out.heatmap.astype(jnp.float32), hm_t) * fw[:, None, None, None]
     n_peaks = jnp.maximum(jnp.sum((hm_t >= 1.0).astype(jnp.float32)), 1.0)
     loss_hm = jnp.sum(hm_l) / n_peaks
     # Matching.
@@ -295,7 +297,7 @@ class TransFusionHead(nn.Module):
     posf = pos.astype(jnp.float32)
     n_pos = jnp.maximum(jnp.sum(posf), 1.0)
     cls_t = jax.nn.one_hot(jnp.where(pos, m_labels, -1), k_cls, dtype=jnp.float32)
-    loss_cls = jnp.sum(common.sigmoid_focal_loss(logits, cls_t)) / n_pos
+    loss_cls = jnp.sum(common.sigmoid_focal_loss(logits, cls_t) * fw[:, None, None]) / n_pos
     tgt = self.encode_boxes(m_boxes)
     cw = jnp.asarray(self.code_weights, jnp.float32)
     loss_bbox = jnp.sum(jnp.abs(codes - tgt) * cw * posf[..., None]) / n_pos
