@@ -299,3 +299,34 @@ def test_box_source_teacher_and_union_regions(setup_conv):
     metrics("teacher")
   with pytest.raises(ValueError, match="box_source must be one of"):
     metrics("boxes", decode_as(1.0))
+
+
+def test_unlabelled_frame_distilled_through_teacher_regions(setup_conv):
+  """A frame with labelled=False and no boxes: GT regions give it no box-aware KD; "union" regions
+  from teacher detections (here: its true boxes) give it exactly the GT regions it would have had."""
+  import dataclasses
+  from mambakd_jax.models.heads.common import Detections
+  from mambakd_jax.train.step import teacher_forward
+  cfg, spec, teacher, student, proj, t_vars, state, batch, step = setup_conv
+  t_out = jax.jit(teacher_forward(teacher))(t_vars, batch)
+  stripped = dict(batch)
+  stripped["gt_mask"] = np.asarray(batch["gt_mask"]).copy()
+  stripped["gt_mask"][1] = False
+  stripped["labelled"] = np.array([True, False])
+  only0 = dict(stripped)
+  only0.pop("labelled")
+
+  def decode(out):   # the teacher "detects" every true box of both frames
+    return Detections(boxes=jnp.asarray(batch["gt_boxes"]), scores=jnp.full(batch["gt_mask"].shape, 0.9),
+                      labels=jnp.asarray(batch["gt_labels"]), mask=jnp.asarray(batch["gt_mask"]))
+
+  def metrics(source, b):
+    sp = dataclasses.replace(spec, box_source=source, teacher_box_score=0.5)
+    return jax.jit(distill_step(student, teacher, proj, sp, decode if source != "gt" else None,
+                                one_function=False))(state, t_out, b)[1]
+
+  full, gt_only, union = metrics("gt", batch), metrics("gt", stripped), metrics("union", stripped)
+  assert 0 < int(gt_only["kd_num_common"]) < int(full["kd_num_common"])
+  assert int(gt_only["kd_num_common"]) == int(metrics("gt", only0)["kd_num_common"])
+  assert int(union["kd_num_common"]) == int(full["kd_num_common"])
+  np.testing.assert_allclose(float(union["kd_feat"]), float(full["kd_feat"]), rtol=1e-6)
