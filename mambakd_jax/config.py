@@ -363,8 +363,9 @@ def _distill_config() -> ml_collections.ConfigDict:
   k.teacher_box_score = 0.3
   k.projector = "mamba"             # mamba | mlp | transformer | conv1x1
   k.feature_source = "final"        # "final" or "block<i>" (output of backbone block i)
-  k.feature_reduce = "sum"          # L_KD^Mamba per voxel: "sum" over channels (the printed equation) or
-                                    #   "mean" over channels (1/C of it, as a PyTorch mse_loss)
+  k.feature_reduce = "mean"         # L_KD^Mamba per voxel: "mean" over channels (1/C of the printed
+                                    #   equation, as a PyTorch mse_loss; chosen by a 3-seed demo run,
+                                    #   distill/losses.py) or "sum" over channels (the printed equation)
   k.head_weights = {"cls": 1.0, "reg": 1.0, "hm": 1.0}
   k.baseline = ml_collections.ConfigDict()   # method-specific knobs (see distill/baselines.py)
   kb = k.baseline

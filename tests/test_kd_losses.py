@@ -196,9 +196,9 @@ def test_feature_reduce_from_config():
   from mambakd_jax.config import make_config
   from mambakd_jax.distill.step import DistillSpec
   cfg = make_config("tiny")
-  assert cfg.distill.feature_reduce == "sum" and DistillSpec.from_config(cfg).feature_reduce == "sum"
-  cfg.distill.feature_reduce = "mean"
-  assert DistillSpec.from_config(cfg).feature_reduce == "mean"
+  assert cfg.distill.feature_reduce == "mean" and DistillSpec.from_config(cfg).feature_reduce == "mean"
+  cfg.distill.feature_reduce = "sum"
+  assert DistillSpec.from_config(cfg).feature_reduce == "sum"
 
 
 def test_bad_inputs():

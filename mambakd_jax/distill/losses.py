@@ -8,7 +8,8 @@ where I_common = I_T ∩ I_S are the voxel coordinates that are valid in both th
 (projected) student voxel sets and, when box-aware, whose cells overlap the union of the sample's GT
 boxes (`voxels_in_boxes`). Voxels are matched by coordinates (batch, z, y, x), not by row: the two
 sets can differ because voxel diffusion generates different voxels. The loss is 0 (not NaN) when I_common is empty.
-`config.distill.feature_reduce = "mean"` divides it by the channel count C as well (see `box_aware_feature_kd`).
+`config.distill.feature_reduce = "mean"` (the default) divides it by the channel count C as well; "sum" is the
+equation as printed (see `box_aware_feature_kd` for why the default is the mean).
 
 Head KD (L_KD^head = w_cls L_cls + w_reg L_reg + w_hm L_hm, weights `config.distill.head_weights`):
   * hm: mean squared difference of the sigmoid heatmaps (dense, every cell and class);
@@ -142,7 +143,12 @@ def box_aware_feature_kd(teacher: SparseVoxels, student_projected: SparseVoxels,
   reduce (`config.distill.feature_reduce`): "sum" = sum of the squared differences over the C channels,
   divided by |I_common|, i.e. the squared L2 norm of the equation printed in the paper (§III-D);
   "mean" = also divided by C (the mean over voxels and channels, as `torch.nn.functional.mse_loss`
-  over the selected voxels), C times smaller. "sum" is the default for now.
+  over the selected voxels), C times smaller. This function defaults to the printed equation;
+  `config.distill.feature_reduce` defaults to "mean": in the 3-seed demo experiment (docs/results.md,
+  student-h, 200 steps, the shipped teacher) "mean" beat the student without KD on mAP in every seed
+  (8.91 +- 1.89 vs 5.63 +- 2.38) while "sum" lost one seed (8.06 +- 1.01); with "sum" the feature term
+  stays ~5x the detection loss to the end of training, with "mean" (C = 32) it is below it. "sum" gave
+  the higher NDS (15.10 vs 13.48, no KD 13.48).
 
   Args:
     teacher: teacher voxels (Nt, C_T) of the distilled backbone level (no gradient flows into it).

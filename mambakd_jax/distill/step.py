@@ -31,7 +31,7 @@ class DistillSpec:
   beta: float = 0.5
   box_aware: bool = True
   feature_source: str = "final"
-  feature_reduce: str = "sum"
+  feature_reduce: str = "mean"
   head_weights: Tuple[Tuple[str, float], ...] = (("cls", 1.0), ("reg", 1.0), ("hm", 1.0))
   box_source: str = "gt"
   teacher_box_score: float = 0.3
