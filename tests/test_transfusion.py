@@ -147,6 +147,8 @@ def test_forward_shapes_and_query_invariants():
       win = hm[b].reshape(16, 16, k)[y - 1:y + 2, x - 1:x + 2, c]
       assert hm[b, i, c] >= win.max() - 1e-7        # a 3x3 local maximum
   assert head.no_suppress_classes == (8, 9) and head.nms_classes == (8, 9)
+  # Focal-loss prior: the untrained heatmap says "background" (median cell probability ~0.1, not 0.5).
+  assert 0.05 < float(np.median(hm)) < 0.2
 
 
 def test_local_cross_attention_ignores_cells_outside_the_window():
@@ -310,7 +312,7 @@ def test_tiny_head_overfits_two_boxes():
 
   params, stats, state = v["params"], v["batch_stats"], opt.init(v["params"])
   losses = []
-  for _ in range(300):
+  for _ in range(600):   # the pedestrian's box needs ~600 Adam steps from the focal-loss prior init
     params, stats, state, l = step(params, stats, state)
     losses.append(float(l))
   losses = np.asarray(losses)

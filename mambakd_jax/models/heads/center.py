@@ -89,7 +89,7 @@ class CenterHead(nn.Module):
       for i in range(self.num_hm_conv - 1):
         y = nn.Conv(c, (3, 3), padding=p, kernel_init=kinit, name=f"{name}_conv{i}")(y)
         y = nn.relu(_bn(train, f"{name}_bn{i}")(y))
-      binit = nn.initializers.constant(-2.19) if name == "hm" else nn.initializers.zeros
+      binit = nn.initializers.constant(common.HEATMAP_PRIOR_BIAS) if name == "hm" else nn.initializers.zeros
       outs[name] = nn.Conv(ch, (3, 3), padding=p, kernel_init=kinit, bias_init=binit, name=f"{name}_out")(y)
     heatmap = outs["hm"]
     dense = jnp.concatenate([outs[n] for n, _ in _HEADS], -1)  # (B, H, W, 10) raw CenterHead code

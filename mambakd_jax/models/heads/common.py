@@ -31,6 +31,9 @@ def clamp_sigmoid(x: jax.Array, eps: float = 1e-4) -> jax.Array:
   return jnp.clip(jax.nn.sigmoid(x), eps, 1.0 - eps)
 
 
+HEATMAP_PRIOR_BIAS = -2.19   # log(0.1 / 0.9): every heatmap logit starts at class probability 0.1
+
+
 def frame_weights(batch, b: int) -> jax.Array:
   """(B,) float32: 1 for a frame whose labels are known, 0 for one marked `labelled=False` (its
   negatives are unknown, so it adds nothing to the detection loss). Every frame without the key."""

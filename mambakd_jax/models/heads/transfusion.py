@@ -12,7 +12,11 @@ Deviations from the PyTorch file, on purpose:
 - key/value projections are applied once on the full grid and then gathered (mathematically the
   same attention, much less memory);
 - the IoU cost / IoU loss use the true 3D IoU with z = box centre (the original evaluates both
-  boxes at their encoded "height" z + dz/2).
+  boxes at their encoded "height" z + dz/2);
+- the dense heatmap's last conv starts with bias `common.HEATMAP_PRIOR_BIAS` = -2.19 (sigmoid 0.1, the
+  focal-loss prior of CenterPoint's heatmap head); OpenPCDet leaves PyTorch's default there, so every
+  cell starts near p = 0.5 and the first ~40 demo steps only learn that almost every cell is background
+  (the initial heatmap loss is ~10^3 instead of ~10).
 
 Box code: see `targets.py` (cx, cy in feature-grid units, height = z + 0.5 dz, log dims, sin, cos,
 vx, vy). Labels are 0-based.
@@ -168,7 +172,8 @@ class TransFusionHead(nn.Module):
     feat = nn.Conv(c, (3, 3), padding=((1, 1), (1, 1)), kernel_init=kinit, name="shared_conv")(bev)
     y = nn.Conv(c, (3, 3), padding=((1, 1), (1, 1)), kernel_init=kinit, name="hm_conv1")(feat)
     y = nn.relu(_bn(train, "hm_bn")(y))
-    heatmap = nn.Conv(k_cls, (3, 3), padding=((1, 1), (1, 1)), kernel_init=kinit, name="hm_conv2")(y)
+    heatmap = nn.Conv(k_cls, (3, 3), padding=((1, 1), (1, 1)), kernel_init=kinit,
+                      bias_init=nn.initializers.constant(common.HEATMAP_PRIOR_BIAS), name="hm_conv2")(y)
 
     # Query initialisation: local maxima of the (detached) sigmoid heatmap, top-Q over cells x classes.
     hm = jax.nn.sigmoid(jax.lax.stop_gradient(heatmap))
@@ -217,7 +222,7 @@ class TransFusionHead(nn.Module):
     for name, ch in _HEADS + (("heatmap", k_cls), ("iou", 1)):
       z = nn.Dense(self.head_conv, kernel_init=_torch_default, name=f"{name}_fc1")(q_feat)
       z = nn.relu(_bn(train, f"{name}_bn")(z))
-      binit = nn.initializers.constant(-2.19) if name == "heatmap" else nn.initializers.zeros
+      binit = nn.initializers.constant(common.HEATMAP_PRIOR_BIAS) if name == "heatmap" else nn.initializers.zeros
       outs[name] = nn.Dense(ch, kernel_init=_torch_default, bias_init=binit, name=f"{name}_fc2")(z)
     center = outs["center"] + q_pos
     boxes = jnp.concatenate([center, outs["height"], outs["dim"], outs["rot"], outs["vel"]], -1)
