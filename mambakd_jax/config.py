@@ -332,9 +332,9 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.compute_dtype = "float32"
   if scale in ("demo", "tiny"):
     # Demo: a short student schedule so that the default `run` (with the shipped teacher) shows the whole
-    # pipeline on a laptop CPU (measured 2026-12-18 on an idle 2-core VM: 13.9 min end to end with an
-    # empty XLA cache). The students are smoke-trained: raise --config.train.steps, or set it to -1 to
-    # train `epochs` full epochs, for accuracy (docs/results.md has trained numbers).
+    # pipeline on a laptop CPU (measured 2026-12-21 on an idle 2-core VM: 8.0 min end to end with an
+    # empty XLA cache). The students are smoke-trained: ~200 steps are needed before they detect
+    # (--config.train.steps=200, or -1 for `epochs` full epochs; docs/results.md has trained numbers).
     t.batch_size = 2
     t.epochs = 6
     t.steps = 8
