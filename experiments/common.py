@@ -8,7 +8,7 @@ import os
 import platform
 import sys
 import time
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if REPO not in sys.path:
@@ -163,6 +163,43 @@ def distill_and_eval(student_cfg, teacher_cfg, teacher_dir: str, run_dir: str, a
     return dict(ev, seed=seed, config=c.name, method=method, train_seconds=time.time() - t0,
                 last_loss=float(res.last_metrics.get("loss", float("nan"))), history=res.history)
   return cached(run_dir, go)
+
+
+def frozen_teacher(parser, args, t_cfg, s_cfg, data_dir: str) -> Tuple[str, Dict[str, Any]]:
+  """(checkpoint dir, evaluation) of the teacher the KD scripts distil from: `--teacher-ckpt` (a folder
+  with checkpoints/ and config.json, or builtin:<name>), which must match the student's model / data
+  config, else `t_cfg` trained (seed 0) in `<workdir>/teacher/seed0`. Bad values end in parser.error."""
+  if not args.teacher_ckpt:
+    teacher_dir = os.path.join(args.workdir, "teacher", "seed0")
+    return teacher_dir, train_and_eval(t_cfg, teacher_dir, args, 0, data_dir)
+  from mambakd_jax import pipeline
+  teacher_dir = pipeline.builtin_path(args.teacher_ckpt)
+  if not os.path.isfile(os.path.join(teacher_dir, "config.json")):
+    parser.error(f"--teacher-ckpt {args.teacher_ckpt}: no config.json in {teacher_dir}")
+  diffs = pipeline.shipped_differences(pipeline.teacher_config(s_cfg), teacher_dir)
+  if diffs:
+    parser.error(f"--teacher-ckpt {args.teacher_ckpt} was trained with another model / data config: "
+                 f"{', '.join(diffs[:6])}")
+  return teacher_dir, cached(os.path.join(args.workdir, "teacher", "loaded"), lambda: dict(
+      evaluate_workdir(t_cfg, teacher_dir, data_dir, args.eval_samples), seed=0, config=t_cfg.name,
+      checkpoint=args.teacher_ckpt))
+
+
+DETECTION_METRICS = ("mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP", "NDS")
+
+
+def metric_rows(results: Mapping[str, Sequence[Mapping[str, Any]]], labels: Mapping[str, str]
+                ) -> Tuple[List[List[str]], Dict[str, Any], List[str]]:
+  """(table rows, {key: {metric: mean_std}}, header) over the runs of each key of `labels` (in order):
+  mAP / NDS in %, TP errors as they are."""
+  rows, summary = [], {}
+  for key, label in labels.items():
+    stats = {k: mean_std([r[k] for r in results[key]]) for k in DETECTION_METRICS}
+    summary[key] = stats
+    rows.append([label] + [pm(stats[k], 100.0 if k in ("mAP", "NDS") else 1.0,
+                              ".2f" if k in ("mAP", "NDS") else ".3f") for k in DETECTION_METRICS])
+  header = [f"{k} {'↑' if k in ('mAP', 'NDS') else '↓'}" for k in DETECTION_METRICS]
+  return rows, summary, header
 
 
 def predict(config, workdir: str, batch) -> Dict[str, Any]:

@@ -27,7 +27,6 @@ LABELS = {"none": "Student model w/o KD", "fitnet": "Student model + FitNet", "m
           "fg": "Student model + FG", "sparsekd": "Student model + SparseKD",
           "pointdistiller": "Student model + PointDistiller", "itkd": "Student model + itKD",
           "ours": "Student model + Ours"}
-METRICS = ("mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP", "NDS")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -48,20 +47,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   data_dir = a.workdir   # the synthetic set is generated once into <workdir>/data
   t_cfg = common.configure("teacher", a)
   s_cfg = common.configure(a.student, a)
-  if a.teacher_ckpt:
-    from mambakd_jax import pipeline
-    teacher_dir = pipeline.builtin_path(a.teacher_ckpt)
-    if not os.path.isfile(os.path.join(teacher_dir, "config.json")):
-      p.error(f"--teacher-ckpt {a.teacher_ckpt}: no config.json in {teacher_dir}")
-    diffs = pipeline.shipped_differences(pipeline.teacher_config(s_cfg), teacher_dir)
-    if diffs:
-      p.error(f"--teacher-ckpt {a.teacher_ckpt} was trained with another model / data config: {', '.join(diffs[:6])}")
-    teacher = common.cached(os.path.join(a.workdir, "teacher", "loaded"), lambda: dict(
-        common.evaluate_workdir(t_cfg, teacher_dir, data_dir, a.eval_samples), seed=0, config=t_cfg.name,
-        checkpoint=a.teacher_ckpt))
-  else:
-    teacher_dir = os.path.join(a.workdir, "teacher", "seed0")
-    teacher = common.train_and_eval(t_cfg, teacher_dir, a, 0, data_dir)
+  teacher_dir, teacher = common.frozen_teacher(p, a, t_cfg, s_cfg, data_dir)
   results = {"teacher": [teacher]}
   results.update({m: [] for m in methods})
   for s in seeds:   # seed-major: an interrupted sweep leaves complete, paired seeds behind
@@ -69,17 +55,12 @@ def main(argv: Optional[List[str]] = None) -> int:
       run = os.path.join(a.workdir, f"{a.student}_{m}", f"seed{s}")
       results[m].append(common.distill_and_eval(s_cfg, t_cfg, teacher_dir, run, a, s, data_dir, m))
       print(f"{m} seed {s}: mAP {results[m][-1]['mAP']:.4f} NDS {results[m][-1]['NDS']:.4f}", flush=True)
-  rows, summary = [], {}
-  for key in ["teacher"] + methods:
-    stats = {k: common.mean_std([r[k] for r in results[key]]) for k in METRICS}
-    summary[key] = stats
-    label = "Teacher model w/o KD (seed 0)" if key == "teacher" else LABELS[key]
-    rows.append([label] + [common.pm(stats[k], 100.0 if k in ("mAP", "NDS") else 1.0,
-                                     ".2f" if k in ("mAP", "NDS") else ".3f") for k in METRICS])
+  rows, summary, header = common.metric_rows(
+      results, {"teacher": "Teacher model w/o KD (seed 0)", **{m: LABELS[m] for m in methods}})
   md = common.header_lines("Comparison of knowledge distillation methods", argv)
   md += (f"\nStudent: {a.student}; scale {a.scale}; training subset {a.subset}; seeds {seeds} "
          f"(mean ± std over seeds; teacher: one run).\n\n")
-  md += common.markdown_table(["KD scheme"] + [f"{k} {'↑' if k in ('mAP', 'NDS') else '↓'}" for k in METRICS], rows)
+  md += common.markdown_table(["KD scheme"] + header, rows)
   paths = common.write_results(a.workdir, "kd_methods", {
       "machine": common.machine(), "date": common.now(), "argv": argv or sys.argv, "scale": a.scale,
       "subset": a.subset, "seeds": seeds, "student": a.student, "runs": results, "summary": summary}, md)

@@ -39,7 +39,6 @@ LABELS = {"none_labelled": "Student w/o KD, labelled frames only",
           "gt_labelled": "Student + KD (GT regions), labelled frames only",
           "gt_all": "Student + KD (GT regions), all frames",
           "union_all": "Student + KD (GT + teacher regions), all frames"}
-METRICS = ("mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP", "NDS")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -64,20 +63,7 @@ def main(argv: Optional[List[str]] = None) -> int:
   t_cfg = common.configure("teacher", a)
   t_cfg.data.subset = a.labelled
   s_base = common.configure(a.student, a)
-  if a.teacher_ckpt:
-    from mambakd_jax import pipeline
-    teacher_dir = pipeline.builtin_path(a.teacher_ckpt)
-    if not os.path.isfile(os.path.join(teacher_dir, "config.json")):
-      p.error(f"--teacher-ckpt {a.teacher_ckpt}: no config.json in {teacher_dir}")
-    diffs = pipeline.shipped_differences(pipeline.teacher_config(s_base), teacher_dir)
-    if diffs:
-      p.error(f"--teacher-ckpt {a.teacher_ckpt} was trained with another model / data config: {', '.join(diffs[:6])}")
-    teacher = common.cached(os.path.join(a.workdir, "teacher", "loaded"), lambda: dict(
-        common.evaluate_workdir(t_cfg, teacher_dir, data_dir, a.eval_samples), seed=0, config=t_cfg.name,
-        checkpoint=a.teacher_ckpt))
-  else:
-    teacher_dir = os.path.join(a.workdir, "teacher", "seed0")
-    teacher = common.train_and_eval(t_cfg, teacher_dir, a, 0, data_dir)
+  teacher_dir, teacher = common.frozen_teacher(p, a, t_cfg, s_base, data_dir)
   results = {"teacher": [teacher]}
   results.update({m: [] for m in arms})
   for s in seeds:   # seed-major: an interrupted sweep leaves complete, paired seeds behind
@@ -89,18 +75,12 @@ def main(argv: Optional[List[str]] = None) -> int:
       run = os.path.join(a.workdir, arm, f"seed{s}")
       results[arm].append(common.distill_and_eval(c, t_cfg, teacher_dir, run, a, s, data_dir, method))
       print(f"{arm} seed {s}: mAP {results[arm][-1]['mAP']:.4f} NDS {results[arm][-1]['NDS']:.4f}", flush=True)
-  rows, summary = [], {}
-  for key in ["teacher"] + arms:
-    stats = {k: common.mean_std([r[k] for r in results[key]]) for k in METRICS}
-    summary[key] = stats
-    label = ("Teacher (seed 0), " + ("--teacher-ckpt " + a.teacher_ckpt if a.teacher_ckpt else "labelled frames only")
-             if key == "teacher" else LABELS[key])
-    rows.append([label] + [common.pm(stats[k], 100.0 if k in ("mAP", "NDS") else 1.0,
-                                     ".2f" if k in ("mAP", "NDS") else ".3f") for k in METRICS])
+  t_label = "Teacher (seed 0), " + ("--teacher-ckpt " + a.teacher_ckpt if a.teacher_ckpt else "labelled frames only")
+  rows, summary, header = common.metric_rows(results, {"teacher": t_label, **{m: LABELS[m] for m in arms}})
   md = common.header_lines("KD on frames without labels", argv)
   md += (f"\nStudent: {a.student}; scale {a.scale}; labelled fraction {a.labelled}; seeds {seeds} "
          f"(mean ± std over seeds; teacher: one run).\n\n")
-  md += common.markdown_table(["Run"] + [f"{k} {'↑' if k in ('mAP', 'NDS') else '↓'}" for k in METRICS], rows)
+  md += common.markdown_table(["Run"] + header, rows)
   paths = common.write_results(a.workdir, "kd_unlabelled", {
       "machine": common.machine(), "date": common.now(), "argv": argv or sys.argv, "scale": a.scale,
       "labelled": a.labelled, "seeds": seeds, "student": a.student, "teacher_ckpt": a.teacher_ckpt,
