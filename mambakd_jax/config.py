@@ -427,6 +427,7 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
     c.teacher.train_steps = 400     # the recipe of the shipped demo teacher (experiments/ship_teacher.py)
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
+  c.run.precompile = True           # compile the student stages' steps ahead on a background thread
   c.model.pruning.width_3db = width_3db
   c.model.pruning.width_bb = width_bb
   c.model.pruning.width_dh = width_dh

@@ -33,7 +33,7 @@ import numpy as np
 
 from mambakd_jax import fileio
 from mambakd_jax.models.initialize import fast_init
-from mambakd_jax.train import loop, sharding
+from mambakd_jax.train import loop, precompile, sharding
 from mambakd_jax.train import step as train_step
 from mambakd_jax.train.checkpoint import restore_variables
 
@@ -104,8 +104,14 @@ def forward_fn(config) -> Callable:
          + str(config.train.get("compute_dtype", "float32")))
   if key not in _FORWARD_CACHE:
     fns = loop.detector_fns(config)
-    _FORWARD_CACHE[key] = jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0]))
+    _FORWARD_CACHE[key] = precompile.Prepared(
+        jax.jit(lambda v, b: fns.decode(fns.apply(v, b, False, None)[0])), f"{config.name} forward")
   return _FORWARD_CACHE[key]
+
+
+def first_eval_batch(val_ds) -> Dict[str, np.ndarray]:
+  """The first batch `evaluate` feeds the forward (batch 1, the first validation frame)."""
+  return next(iter(val_ds.eval_iterator(1)))[0]
 
 
 def measure_latency(config, variables, batch, runs: int, warmup: int) -> float:
@@ -225,28 +231,66 @@ def _sampler(config, train_ds) -> loop.StepSampler:
   return loop.StepSampler(train_ds, int(config.train.batch_size), seed=int(config.train.seed))
 
 
-def train_detector(config, workdir: str, train_ds, val_ds, desc: str = "train",
-                   init_variables: Optional[Mapping[str, Any]] = None) -> Tuple[Dict[str, Any], loop.LoopResult]:
-  """Trains one detector (teacher, or student without KD) in `workdir`; resumes if checkpoints exist."""
-  save_config(config, workdir)
+class Stage(NamedTuple):
+  """A training stage built before it runs, so that its compiles can be queued ahead (`prepare`)."""
+  config: ml_collections.ConfigDict
+  desc: str
+  sampler: loop.StepSampler
+  total: int
+  mesh: Any
+  make_state: Callable[[], Any]
+  step: Callable                        # step(state, *step_args, batch) -> (state, metrics)
+  step_args: Tuple[Any, ...]
+  prepare: Callable[..., None]          # prepare(precompiler, first host batch): queue the step's compiles
+
+
+def first_batch(stage: Stage) -> Dict[str, np.ndarray]:
+  """The host batch of step 0 of `stage`, cut to its capacity rung as the loop cuts it (one process)."""
+  return stage.sampler.finish(stage.sampler.share(0)[1], int)
+
+
+def detector_stage(config, train_ds, desc: str = "train", init_variables: Optional[Mapping[str, Any]] = None
+                   ) -> Stage:
+  """One detector (teacher, or student without KD) trained alone."""
   fns = loop.detector_fns(config)
   sampler = _sampler(config, train_ds)
   total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
   rng = jax.random.PRNGKey(int(config.train.seed))
   p_rng, s_rng = jax.random.split(rng)
   ex = example_batch(train_ds)
+  tx = loop.make_optimizer(config.train, total)
 
   def make_state():
     variables = init_variables or fns.init(p_rng, ex)
-    return loop.create_state(config.train, variables, total, s_rng)
+    return loop.create_state(config.train, variables, total, s_rng, tx=tx)
 
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
-  step = sharding.jit_data_parallel(train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh)
-  eval_fn = _eval_fn(config, val_ds, workdir, desc)
-  res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
-                      step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, eval_fn=eval_fn, desc=desc)
+  step = precompile.Prepared(sharding.jit_data_parallel(
+      train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh), f"{desc} step")
+  rep, dat = sharding.replicated(mesh), sharding.data_sharding(mesh)
+
+  def prepare(pre: precompile.Precompiler, batch) -> None:
+    pre.prepare(step, lambda: precompile.abstract(jax.eval_shape(make_state), rep),
+                precompile.abstract(batch, dat))
+
+  return Stage(config, desc, sampler, total, mesh, make_state, step, (), prepare)
+
+
+def run_stage(stage: Stage, workdir: str, val_ds) -> Tuple[Dict[str, Any], loop.LoopResult]:
+  """Runs (or resumes) `stage` in `workdir` with periodic validation; returns (variables, result)."""
+  save_config(stage.config, workdir)
+  res = loop.run_loop(workdir=workdir, train_config=stage.config.train, state=None, make_state=stage.make_state,
+                      step_fn=stage.step, sampler=stage.sampler, total_steps=stage.total, mesh=stage.mesh,
+                      step_args=stage.step_args, eval_fn=_eval_fn(stage.config, val_ds, workdir, stage.desc),
+                      desc=stage.desc)
   return variables_of(res.state), res
+
+
+def train_detector(config, workdir: str, train_ds, val_ds, desc: str = "train",
+                   init_variables: Optional[Mapping[str, Any]] = None) -> Tuple[Dict[str, Any], loop.LoopResult]:
+  """Trains one detector (teacher, or student without KD) in `workdir`; resumes if checkpoints exist."""
+  return run_stage(detector_stage(config, train_ds, desc, init_variables), workdir, val_ds)
 
 
 def _eval_limit(config) -> Optional[int]:
@@ -269,13 +313,12 @@ def _eval_fn(config, val_ds, workdir: str, tag: str) -> Optional[Callable]:
   return fn
 
 
-def distill_student(config, t_config, teacher_variables, workdir: str, train_ds, val_ds
-                    ) -> Tuple[Dict[str, Any], loop.LoopResult]:
-  """Distils the student of `config` from the teacher (`config.distill.method`, a name of
-  `distill.registry.KD_METHODS`; "none" trains the student alone) in `workdir`."""
+def distill_stage(config, t_config, teacher_variables, train_ds) -> Stage:
+  """The student of `config` distilled from the teacher (`config.distill.method`, a name of
+  `distill.registry.KD_METHODS`; "none" trains the student alone)."""
   from mambakd_jax.distill import registry
   if str(config.distill.method) == registry.NO_KD:
-    return train_detector(config, workdir, train_ds, val_ds, desc="student")
+    return detector_stage(config, train_ds, desc="student")
   s_fns, t_fns = loop.detector_fns(config), loop.detector_fns(t_config)
   ex = example_batch(train_ds)
   t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
@@ -283,10 +326,10 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
   _log(f"KD method {kd.name}: detection-loss weight {kd.det_loss_weight:g}, teacher-dependent student init "
        f"{'on' if kd.init_student else 'off'}, teacher labels in the student batch "
        f"{'on' if kd.batch_transform else 'off'}")
-  save_config(config, workdir)
   sampler = _sampler(config, train_ds)
   total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
   p_rng, k_rng, s_rng = jax.random.split(jax.random.PRNGKey(int(config.train.seed) + 1), 3)
+  tx = loop.make_optimizer(config.train, total)
 
   def make_state():
     s_vars = s_fns.init(p_rng, ex)
@@ -294,22 +337,36 @@ def distill_student(config, t_config, teacher_variables, workdir: str, train_ds,
       s_vars = kd.init_student(s_vars, teacher_variables)
     kd_params = fast_init(lambda sv, tv, b, r: train_step.init_kd_params(kd, s_fns, sv, t_fns, tv, b, r))(
         s_vars, teacher_variables, ex, k_rng)
-    return loop.create_state(config.train, s_vars, total, s_rng, {kd.param_key: kd_params})
+    return loop.create_state(config.train, s_vars, total, s_rng, {kd.param_key: kd_params}, tx=tx)
 
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
   # Two executables: the frozen teacher's forward and the student's KD step.
-  t_fwd = sharding.jit_data_parallel(train_step.teacher_forward(t_fns), mesh, num_replicated_args=1)
-  kd_jit = sharding.jit_data_parallel(
-      train_step.make_step(s_fns, loop.lr_schedule(config.train, total), kd), mesh, num_replicated_args=2)
+  t_fwd = precompile.Prepared(sharding.jit_data_parallel(train_step.teacher_forward(t_fns), mesh,
+                                                         num_replicated_args=1), "teacher forward")
+  kd_jit = precompile.Prepared(sharding.jit_data_parallel(
+      train_step.make_step(s_fns, loop.lr_schedule(config.train, total), kd), mesh, num_replicated_args=2),
+      "distill step")
 
   def step(state, teacher_variables, batch):
     return kd_jit(state, t_fwd(teacher_variables, batch), batch)
 
-  res = loop.run_loop(workdir=workdir, train_config=config.train, state=None, make_state=make_state,
-                      step_fn=step, sampler=sampler, total_steps=total, mesh=mesh, step_args=(teacher_variables,),
-                      eval_fn=_eval_fn(config, val_ds, workdir, "distill"), desc="distill")
-  return variables_of(res.state), res
+  rep, dat = sharding.replicated(mesh), sharding.data_sharding(mesh)
+
+  def prepare(pre: precompile.Precompiler, batch) -> None:
+    t_abs, b_abs = precompile.abstract(teacher_variables, rep), precompile.abstract(batch, dat)
+    pre.prepare(t_fwd, t_abs, b_abs)
+    pre.prepare(kd_jit, lambda: precompile.abstract(jax.eval_shape(make_state), rep),
+                lambda: precompile.abstract(t_fwd.eval_shape(t_abs, b_abs), rep), b_abs)
+
+  return Stage(config, "distill", sampler, total, mesh, make_state, step, (teacher_variables,), prepare)
+
+
+def distill_student(config, t_config, teacher_variables, workdir: str, train_ds, val_ds
+                    ) -> Tuple[Dict[str, Any], loop.LoopResult]:
+  """Distils the student of `config` from the teacher in `workdir` (`distill_stage`); resumes if
+  checkpoints exist."""
+  return run_stage(distill_stage(config, t_config, teacher_variables, train_ds), workdir, val_ds)
 
 
 def _same_model(config, d: str) -> bool:
@@ -436,24 +493,43 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   t_cfg, t_vars = teacher.config, teacher.variables
   if teacher.history is not None:
     histories[t_cfg.name] = teacher.history
-  rows["teacher"] = {"name": t_cfg.name, **cached_eval(t_cfg, t_vars, val_ds, teacher.dir, teacher.eval_tag)}
 
-  s_vars = None
-  if bool(config.run.student_without_kd):
-    _log(f"stage: {config.name} without KD")
-    s_dir = os.path.join(workdir, "student")
-    s_vars, s_res = train_detector(config, s_dir, train_ds, val_ds, desc="student")
-    histories[f"{config.name}"] = s_res.history
-    rows["student"] = {"name": f"{config.name}", **cached_eval(config, s_vars, val_ds, s_dir, "student")}
+  # Both student stages are built now, so their compiles run on a background thread (in the order
+  # they are needed) while the teacher is evaluated and the student trains alone.
+  s_stage = detector_stage(config, train_ds, desc="student") if bool(config.run.student_without_kd) else None
+  k_stage = distill_stage(config, t_cfg, t_vars, train_ds)
+  pre = precompile.Precompiler(enabled=bool(config.run.get("precompile", True)))
+  try:
+    if pre.enabled:
+      batch0, val0 = first_batch(k_stage), first_eval_batch(val_ds)
+      s_fns = loop.detector_fns(config)
+      s_vars_abs = lambda: jax.eval_shape(s_fns.init, jax.random.PRNGKey(0), example_batch(train_ds))
+      if s_stage is not None:
+        s_stage.prepare(pre, batch0)
+      pre.prepare(forward_fn(config), s_vars_abs, val0)
+      k_stage.prepare(pre, batch0)
+    rows["teacher"] = {"name": t_cfg.name, **cached_eval(t_cfg, t_vars, val_ds, teacher.dir, teacher.eval_tag)}
 
-  _log(f"stage: {config.name} + KD ({config.distill.method})")
-  k_dir = os.path.join(workdir, "student_kd")
-  k_vars, k_res = distill_student(config, t_cfg, t_vars, k_dir, train_ds, val_ds)
-  histories[f"{config.name}+KD"] = k_res.history
-  rows["student_kd"] = {"name": f"{config.name}+KD", **cached_eval(config, k_vars, val_ds, k_dir, "distill")}
+    s_vars = None
+    if s_stage is not None:
+      _log(f"stage: {config.name} without KD")
+      s_dir = os.path.join(workdir, "student")
+      s_vars, s_res = run_stage(s_stage, s_dir, val_ds)
+      histories[f"{config.name}"] = s_res.history
+      rows["student"] = {"name": f"{config.name}", **cached_eval(config, s_vars, val_ds, s_dir, "student")}
+
+    _log(f"stage: {config.name} + KD ({config.distill.method})")
+    k_dir = os.path.join(workdir, "student_kd")
+    k_vars, k_res = run_stage(k_stage, k_dir, val_ds)
+    histories[f"{config.name}+KD"] = k_res.history
+    rows["student_kd"] = {"name": f"{config.name}+KD", **cached_eval(config, k_vars, val_ds, k_dir, "distill")}
+  finally:
+    pre.close()
+  if pre.seconds:
+    _log("compiled ahead on a background thread: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
 
   _log("stage: batch-1 latency and parameters")
-  lat_batch = next(iter(val_ds.eval_iterator(1)))[0]
+  lat_batch = first_eval_batch(val_ds)
   runs, warm = int(config.eval.latency_runs), int(config.eval.latency_warmup)
   t_lat = measure_latency(t_cfg, t_vars, lat_batch, runs, warm)
   s_lat = measure_latency(config, k_vars, lat_batch, runs, warm)   # same architecture with or without KD

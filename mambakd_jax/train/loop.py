@@ -546,13 +546,15 @@ def _report_truncations(counts: Mapping[str, int], dataset: Any, desc: str, epoc
 
 
 def create_state(train_config, variables: Mapping[str, Any], total_steps: int, rng: jax.Array,
-                 extra_params: Optional[Mapping[str, Any]] = None) -> TrainState:
+                 extra_params: Optional[Mapping[str, Any]] = None, tx: Any = None) -> TrainState:
   """TrainState with adam_onecycle over `total_steps`. extra_params: {"projector": ...} for distillation
-  (params become {"detector": ..., **extra})."""
+  (params become {"detector": ..., **extra}). `tx`: that optimizer, built once by the caller: the
+  state's tree structure holds it, so states made with one `tx` select one compiled step."""
   params, bs = split_variables(variables)
   if extra_params:
     params = {"detector": params, **dict(extra_params)}
-  return TrainState.create(params, make_optimizer(train_config, total_steps), rng, batch_stats=bs)
+  return TrainState.create(params, tx if tx is not None else make_optimizer(train_config, total_steps), rng,
+                           batch_stats=bs)
 
 
 def lr_schedule(train_config, total_steps: int) -> Callable:
