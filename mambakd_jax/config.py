@@ -412,6 +412,7 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.teacher.ckpt = ""               # a checkpoint dir, or builtin:<name> for one shipped in mambakd_jax/assets
                                     #   (experiments/ship_teacher.py); "" = train it in <workdir>/teacher
   c.teacher.train_steps = -1        # steps when the teacher is trained by the run (-1: config.train.steps)
+  c.teacher.train_lr = -1.0         # its peak learning rate then (-1: config.train.lr)
   c.eval = ml_collections.ConfigDict()
   c.eval.num_bev_pictures = 4
   c.eval.livox_distance = 2.0
@@ -425,6 +426,7 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   if scale == "demo":
     c.teacher.ckpt = "builtin:teacher_demo"   # trained by the recipe below (README "What the main job does")
     c.teacher.train_steps = 400     # the recipe of the shipped demo teacher (experiments/ship_teacher.py)
+    c.teacher.train_lr = 0.003
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
   c.run.precompile = True           # compile the student stages' steps ahead on a background thread

@@ -60,7 +60,8 @@ def load_config_file(name_or_path: str, arg: Optional[str] = None) -> ml_collect
 def teacher_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """The teacher's config: its model section from configs/<config.teacher.config>.py at the same scale,
   everything else (data, train, eval, overrides) from `config`; `config.teacher.train_steps` > 0
-  replaces train.steps (the teacher's own schedule when the run trains it)."""
+  replaces train.steps and `config.teacher.train_lr` > 0 train.lr (the teacher's own schedule when
+  the run trains it)."""
   t = copy.deepcopy(config)
   src = load_config_file(str(config.teacher.config), str(config.scale))
   with t.unlocked():
@@ -69,6 +70,9 @@ def teacher_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   steps = int(config.teacher.get("train_steps", -1))
   if steps > 0:
     t.train.steps = steps
+  lr = float(config.teacher.get("train_lr", -1.0))
+  if lr > 0:
+    t.train.lr = lr
   return t
 
 
@@ -249,14 +253,22 @@ def first_batch(stage: Stage) -> Dict[str, np.ndarray]:
   return stage.sampler.finish(stage.sampler.share(0)[1], int)
 
 
+KD_PARAMS_FOLD = 1   # fold-in of the run seed for a KD method's own parameters (the projector)
+
+
+def student_keys(config) -> Tuple[jax.Array, jax.Array]:
+  """(parameter init key, train-state rng) of a detector trained from config.train.seed, alone or distilled."""
+  p_rng, s_rng = jax.random.split(jax.random.PRNGKey(int(config.train.seed)))
+  return p_rng, s_rng
+
+
 def detector_stage(config, train_ds, desc: str = "train", init_variables: Optional[Mapping[str, Any]] = None
                    ) -> Stage:
   """One detector (teacher, or student without KD) trained alone."""
   fns = loop.detector_fns(config)
   sampler = _sampler(config, train_ds)
   total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
-  rng = jax.random.PRNGKey(int(config.train.seed))
-  p_rng, s_rng = jax.random.split(rng)
+  p_rng, s_rng = student_keys(config)
   ex = example_batch(train_ds)
   tx = loop.make_optimizer(config.train, total)
 
@@ -328,7 +340,11 @@ def distill_stage(config, t_config, teacher_variables, train_ds) -> Stage:
        f"{'on' if kd.batch_transform else 'off'}")
   sampler = _sampler(config, train_ds)
   total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
-  p_rng, k_rng, s_rng = jax.random.split(jax.random.PRNGKey(int(config.train.seed) + 1), 3)
+  # The student starts from the weights, step rng (dropout, drop path) and data order of the same
+  # student trained alone (`detector_stage`), so the two runs differ only by the KD terms; the KD
+  # method's own parameters get a key of their own.
+  p_rng, s_rng = student_keys(config)
+  k_rng = jax.random.fold_in(jax.random.PRNGKey(int(config.train.seed)), KD_PARAMS_FOLD)
   tx = loop.make_optimizer(config.train, total)
 
   def make_state():

@@ -725,8 +725,8 @@ def test_sparsekd_pipeline_knobs(tmp_path, monkeypatch):
   monkeypatch.setattr(bl, "label_kd_transform", record_step)
   monkeypatch.setattr(loop, "run_loop", fake_loop)
   monkeypatch.setattr(train_step, "init_kd_params", lambda *a: {})    # SparseKD has no adapter (skips 2 traces)
-  # distill_student's keys: PRNGKey(seed + 1) split in (init, adapter, state)
-  p_rng = jax.random.split(jax.random.PRNGKey(int(cfg.train.seed) + 1), 3)[0]
+  # distill_student initialises the student as the student trained alone (pipeline.student_keys)
+  p_rng = jax.random.split(jax.random.PRNGKey(int(cfg.train.seed)))[0]
   plain = loop.detector_fns(cfg).init(p_rng, ds.get_batch([0], 0))
   states = {}
   for tgi in (False, True):

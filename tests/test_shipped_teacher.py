@@ -25,7 +25,9 @@ def test_shipped_teacher_is_the_default_teacher():
   assert cfg.teacher.ckpt == pipeline.BUILTIN + "teacher_demo"
   assert pipeline.shipped_differences(pipeline.teacher_config(cfg), SHIPPED) == []
   with open(os.path.join(SHIPPED, "config.json")) as f:   # retraining in the run repeats its recipe
-    assert json.load(f)["train"]["steps"] == int(cfg.teacher.train_steps)
+    shipped_train = json.load(f)["train"]
+  assert shipped_train["steps"] == int(cfg.teacher.train_steps)
+  assert shipped_train["lr"] == float(cfg.teacher.train_lr) == float(pipeline.teacher_config(cfg).train.lr)
   size = sum(os.path.getsize(os.path.join(r, n)) for r, _, ns in os.walk(SHIPPED) for n in ns)
   assert size < 20 * 2 ** 20
 
@@ -106,3 +108,5 @@ def test_teacher_train_steps_is_the_teachers_own_schedule():
   assert int(cfg.train.steps) != int(cfg.teacher.train_steps)
   cfg.teacher.train_steps = -1
   assert int(pipeline.teacher_config(cfg).train.steps) == int(cfg.train.steps)
+  cfg.teacher.train_lr = -1.0
+  assert float(pipeline.teacher_config(cfg).train.lr) == float(cfg.train.lr)
