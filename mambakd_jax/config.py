@@ -429,7 +429,7 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
     c.teacher.train_lr = 0.003
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
-  c.run.precompile = True           # compile the student stages' steps ahead on a background thread
+  c.run.precompile = True           # compile the student stages' steps ahead, beside the teacher's validation
   c.model.pruning.width_3db = width_3db
   c.model.pruning.width_bb = width_bb
   c.model.pruning.width_dh = width_dh

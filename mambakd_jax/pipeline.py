@@ -510,11 +510,11 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   if teacher.history is not None:
     histories[t_cfg.name] = teacher.history
 
-  # Both student stages are built now, so their compiles run on a background thread (in the order
-  # they are needed) while the teacher is evaluated and the student trains alone.
+  # Both student stages are built now, so their compiles run on two background threads (in the order
+  # they are needed) while the teacher is evaluated; training starts when they are done.
   s_stage = detector_stage(config, train_ds, desc="student") if bool(config.run.student_without_kd) else None
   k_stage = distill_stage(config, t_cfg, t_vars, train_ds)
-  pre = precompile.Precompiler(enabled=bool(config.run.get("precompile", True)))
+  pre = precompile.Precompiler(enabled=bool(config.run.get("precompile", True)), workers=2)
   try:
     if pre.enabled:
       batch0, val0 = first_batch(k_stage), first_eval_batch(val_ds)
@@ -525,6 +525,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
       pre.prepare(forward_fn(config), s_vars_abs, val0)
       k_stage.prepare(pre, batch0)
     rows["teacher"] = {"name": t_cfg.name, **cached_eval(t_cfg, t_vars, val_ds, teacher.dir, teacher.eval_tag)}
+    pre.wait()
 
     s_vars = None
     if s_stage is not None:

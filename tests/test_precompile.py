@@ -102,3 +102,18 @@ def test_close_drops_queued_compiles_and_their_calls_compile_themselves(compiles
   for k, fn in enumerate(fns):   # none of the calls hangs; each returns the right value
     np.testing.assert_allclose(np.asarray(fn(p, x)["y"]), np.tanh(x @ p["w"]) * k, rtol=1e-5, atol=1e-5)
   assert sum(compiles.values()) <= 5
+
+
+def test_two_workers_and_wait(compiles):
+  p, x = _args(24)
+  pre = precompile.Precompiler(workers=2)
+  fns = [precompile.Prepared(_fn(float(k + 1)), f"w{k}") for k in range(3)]
+  for fn in fns:
+    pre.prepare(fn, p, x)
+  pre.wait()
+  assert sum(compiles.values()) == 3 and set(pre.seconds) == {"w0", "w1", "w2"}
+  for k, fn in enumerate(fns):
+    np.testing.assert_allclose(np.asarray(fn(p, x)["y"]), np.tanh(x @ p["w"]) * (k + 1), rtol=1e-5, atol=1e-5)
+  assert sum(compiles.values()) == 3
+  pre.close()
+  precompile.Precompiler(enabled=False).wait()   # nothing queued: returns at once

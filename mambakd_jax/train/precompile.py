@@ -3,9 +3,10 @@
 XLA:CPU compiles one executable on one core, and a Mamba detector's train step takes a minute or
 more, so a 2-core machine leaves a core idle through every compile. The pipeline knows the shapes
 of every function it will call (the state from `jax.eval_shape`, the batch of the first step, the
-validation frame) before it calls them, so it hands them to a `Precompiler` first: one worker thread
-lowers and compiles them in the order they will be needed while the main thread evaluates the
-teacher or trains the student alone.
+validation frame) before it calls them, so it hands them to a `Precompiler` first: worker threads
+lower and compile them in the order they will be needed, two at a time, while the main thread
+evaluates the teacher; it waits for them before training, so no compile competes with a train step
+(measured: a student step took ~2x longer while a compile ran beside it).
 
 `Prepared(jitted)` is what the caller keeps instead of the jitted function. Its first call waits for
 the background compiles queued for it (never compiling the same shapes twice) and then calls the
@@ -94,15 +95,16 @@ class Prepared:
 
 
 class Precompiler:
-  """One background thread that compiles `Prepared` functions for given argument shapes, in order.
+  """Background threads (`workers`) that compile `Prepared` functions for given argument shapes, in order.
 
   enabled False (or more than one process: every process would have to agree on what to compile):
   `prepare` does nothing and every function compiles on its first call, as without this class.
   """
 
-  def __init__(self, enabled: bool = True):
+  def __init__(self, enabled: bool = True, workers: int = 1):
     self.enabled = bool(enabled) and jax.process_count() == 1
-    self._pool = cf.ThreadPoolExecutor(1, thread_name_prefix="mambakd-compile") if self.enabled else None
+    self._pool = (cf.ThreadPoolExecutor(max(1, int(workers)), thread_name_prefix="mambakd-compile")
+                  if self.enabled else None)
     self._jobs: List[Tuple[threading.Event, threading.Event, cf.Future]] = []
     self.seconds: Dict[str, float] = {}
 
@@ -149,6 +151,10 @@ class Precompiler:
     self._jobs.append((keyed, started, result))
     self._pool.submit(work)
     return result
+
+  def wait(self) -> None:
+    """Blocks until every queued compile has finished (or failed)."""
+    cf.wait([r for _, _, r in self._jobs])
 
   def close(self) -> None:
     """Stops the worker; compiles not yet started are dropped (their calls compile normally)."""
