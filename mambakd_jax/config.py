@@ -331,15 +331,15 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   # `mixed_precision`), for accelerators; "float32" everywhere by default.
   t.compute_dtype = "float32"
   if scale in ("demo", "tiny"):
-    # Demo: a short student schedule so that the default `run` (with the shipped teacher) shows the whole
-    # pipeline on a laptop CPU (measured 2026-12-21 on an idle 2-core VM: 8.0 min end to end with an
-    # empty XLA cache). The students are smoke-trained: ~200 steps are needed before they detect
-    # (--config.train.steps=200, or -1 for `epochs` full epochs; docs/results.md has trained numbers).
+    # Demo: the student schedule of the default `run` (with the shipped teacher): 200 steps (4.4 epochs),
+    # the shortest after which the students detect and KD showed on mAP (3 seeds, docs/results.md); about
+    # 15-21 min end to end on a 2-core VM (README "What the main job does"). --config.train.steps=8 is
+    # a smoke run of the whole pipeline; -1 trains `epochs` full epochs.
     t.batch_size = 2
     t.epochs = 6
-    t.steps = 8
+    t.steps = 200
     t.lr = 0.003
-    t.ckpt_every_steps = 4
+    t.ckpt_every_steps = 50
     t.log_every_steps = 5
     t.eval_every_epochs = 2
   if scale == "tiny":
@@ -429,7 +429,9 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
     c.teacher.train_lr = 0.003
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
-  c.run.precompile = True           # compile the student stages' steps ahead, beside the teacher's validation
+  # True: compile the student stages' steps on two threads beside the teacher's validation (train/precompile.py).
+  # Off by default: on a 2-core VM the parallel compiles each ran 2-3x slower and the run was no faster (README).
+  c.run.precompile = False
   c.model.pruning.width_3db = width_3db
   c.model.pruning.width_bb = width_bb
   c.model.pruning.width_dh = width_dh

@@ -510,11 +510,12 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   if teacher.history is not None:
     histories[t_cfg.name] = teacher.history
 
-  # Both student stages are built now, so their compiles run on two background threads (in the order
-  # they are needed) while the teacher is evaluated; training starts when they are done.
+  # Both student stages are built now, so that with config.run.precompile their compiles run on two
+  # background threads (in the order they are needed) while the teacher is evaluated; training starts
+  # when they are done.
   s_stage = detector_stage(config, train_ds, desc="student") if bool(config.run.student_without_kd) else None
   k_stage = distill_stage(config, t_cfg, t_vars, train_ds)
-  pre = precompile.Precompiler(enabled=bool(config.run.get("precompile", True)), workers=2)
+  pre = precompile.Precompiler(enabled=bool(config.run.get("precompile", False)), workers=2)
   try:
     if pre.enabled:
       batch0, val0 = first_batch(k_stage), first_eval_batch(val_ds)
@@ -543,7 +544,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   finally:
     pre.close()
   if pre.seconds:
-    _log("compiled ahead on a background thread: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
+    _log("compiled ahead on background threads: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
 
   _log("stage: batch-1 latency and parameters")
   lat_batch = first_eval_batch(val_ds)
