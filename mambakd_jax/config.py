@@ -333,7 +333,8 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   if scale in ("demo", "tiny"):
     # Demo: the student schedule of the default `run` (with the shipped teacher): 200 steps (4.4 epochs),
     # the shortest after which the students detect and KD showed on mAP (3 seeds, docs/results.md); 19-21
-    # min end to end measured on a 2-core VM (README "What the main job does"). --config.train.steps=8 is
+    # min end to end measured on a 2-core VM with an empty XLA cache, 12 min with a warm one (README "What
+    # the main job does"). --config.train.steps=8 is
     # a smoke run of the whole pipeline; -1 trains `epochs` full epochs.
     t.batch_size = 2
     t.epochs = 6
