@@ -51,7 +51,7 @@ def run_reduce(s_cfg, t_cfg, teacher_variables, train_ds, steps: int, reduce: st
   total = loop.total_train_steps(cfg.train, sampler.steps_per_epoch)
   ex = pipeline.example_batch(train_ds)
   p_rng, s_rng = pipeline.student_keys(cfg)   # the keys of pipeline.distill_stage
-  k_rng = jax.random.fold_in(jax.random.PRNGKey(int(cfg.train.seed)), pipeline.KD_PARAMS_FOLD)
+  k_rng = pipeline.kd_params_key(cfg)
   t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
   method = kd_step.build(cfg, t_fns, t_shape)
   s_vars = s_fns.init(p_rng, ex)

@@ -262,6 +262,11 @@ def student_keys(config) -> Tuple[jax.Array, jax.Array]:
   return p_rng, s_rng
 
 
+def kd_params_key(config) -> jax.Array:
+  """The init key of a KD method's own parameters (the projector), apart from `student_keys`."""
+  return jax.random.fold_in(jax.random.PRNGKey(int(config.train.seed)), KD_PARAMS_FOLD)
+
+
 def detector_stage(config, train_ds, desc: str = "train", init_variables: Optional[Mapping[str, Any]] = None
                    ) -> Stage:
   """One detector (teacher, or student without KD) trained alone."""
@@ -344,7 +349,7 @@ def distill_stage(config, t_config, teacher_variables, train_ds) -> Stage:
   # student trained alone (`detector_stage`), so the two runs differ only by the KD terms; the KD
   # method's own parameters get a key of their own.
   p_rng, s_rng = student_keys(config)
-  k_rng = jax.random.fold_in(jax.random.PRNGKey(int(config.train.seed)), KD_PARAMS_FOLD)
+  k_rng = kd_params_key(config)
   tx = loop.make_optimizer(config.train, total)
 
   def make_state():

@@ -1,18 +1,16 @@
-"""Ahead-of-time compiles of a run's jitted functions on a background thread.
+"""Ahead-of-time compiles of a run's jitted functions on background threads.
 
 XLA:CPU compiles one executable on one core, and a Mamba detector's train step takes a minute or
-more, so a 2-core machine leaves a core idle through every compile. The pipeline knows the shapes
-of every function it will call (the state from `jax.eval_shape`, the batch of the first step, the
-validation frame) before it calls them, so it hands them to a `Precompiler` first: worker threads
-lower and compile them in the order they will be needed, two at a time, while the main thread
-evaluates the teacher; it waits for them before training, so no compile competes with a train step
-(measured: a student step took ~2x longer while a compile ran beside it).
+more. A caller that knows the shapes of the functions it will call (the state from `jax.eval_shape`,
+the batch of the first step, the validation frame) hands them to a `Precompiler`, whose worker
+threads lower and compile them in the order given while the main thread does other work
+(`pipeline.run` with `config.run.precompile`: beside the teacher's validation, then `wait()` before
+training, since a train step ran ~2x slower with a compile beside it).
 
-`Prepared(jitted)` is what the caller keeps instead of the jitted function. Its first call waits for
-the background compiles queued for it (never compiling the same shapes twice) and then calls the
-jitted function, whose executable cache `lower(...).compile()` has filled. Arguments of other
-shapes compile on the call, as with plain jit. A background compile that fails or was dropped is
-ignored: the call compiles (and raises) as it would have without precompiling.
+`Prepared(jitted)` is what the caller keeps instead of the jitted function. A call with announced
+shapes waits for their background compile (never compiling them twice) and runs that compiled
+executable; other shapes go through the jitted function, as plain jit. A background compile that
+fails or was dropped is ignored: the call compiles (and raises) as it would have without it.
 """
 
 from __future__ import annotations
@@ -33,9 +31,7 @@ def abstract(tree: Any, sharding: Any = None) -> Any:
   (else the leaf's own sharding, for jax arrays)."""
 
   def one(x):
-    if isinstance(x, jax.ShapeDtypeStruct):
-      shape, dtype, weak, sh = x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding
-    elif isinstance(x, jax.Array):
+    if isinstance(x, (jax.ShapeDtypeStruct, jax.Array)):
       shape, dtype, weak, sh = x.shape, x.dtype, getattr(x, "weak_type", False), x.sharding
     else:
       a = np.asarray(x)
