@@ -16,7 +16,12 @@ compiled (lazily, as in training) and the step time is the mean over the batches
               the code before capacity buckets.
   fused_scan: the configs as they are, with the pure-JAX "fused" scan instead of the native CPU
               kernel (ops/scan_cpu.py) that "auto" picks on CPU since 2026-12-20.
-  current:    the configs as they are.
+  current:    the configs as they are (the process with mambakd_jax.hostmem's glibc malloc tunables,
+              as `python -m mambakd_jax.main` runs).
+  default_malloc: the configs as they are in a process with glibc's default malloc (before
+              hostmem: freed step buffers go back to the kernel and fault in again).
+
+Each row also gives the step's kernel (system) CPU time and minor page faults per run.
 
 --profile DIR: after timing, each child traces 2 more runs of its step (jax.profiler, perfetto
 trace and HLO under DIR/<step>_<variant>) and prints where the op time went, by op kind and by
@@ -43,7 +48,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "fused_scan", "current")
+VARIANTS = ("baseline", "fused_scan", "current", "default_malloc")
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -53,7 +58,7 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.model.backbone3d.scan_method = "fused"
   elif variant == "fused_scan":
     cfg.model.backbone3d.scan_method = "fused"
-  elif variant != "current":
+  elif variant not in ("current", "default_malloc"):
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
 
@@ -216,6 +221,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       args_of = lambda b: (state, t_vars, b)
 
   rungs = {}
+  sys_s, faults = [], []   # per timed run: kernel CPU seconds, minor page faults
   for hb in host_batches:
     v = int(hb["voxel_coords"].shape[1])
     jb = {k: jnp.asarray(x) for k, x in hb.items()}
@@ -231,9 +237,13 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
     r = rungs[v]
     best = float("inf")
     for _ in range(repeats):
+      u0 = resource.getrusage(resource.RUSAGE_SELF)
       t0 = time.perf_counter()
       jax.block_until_ready(r["compiled"](*args_of(jb)))
       best = min(best, time.perf_counter() - t0)
+      u1 = resource.getrusage(resource.RUSAGE_SELF)
+      sys_s.append(u1.ru_stime - u0.ru_stime)
+      faults.append(u1.ru_minflt - u0.ru_minflt)
     r["times"].append(best)
   ops = []
   if profile:
@@ -264,6 +274,8 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       "compile_s_max": round(max(r["trace_s"] + r["compile_s"] for r in rungs.values()), 1),
       "achieved_gflops": round(flops / step_s / 1e9, 2), "achieved_gbs": round(nbytes / step_s / 1e9, 2),
       "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
+      "sys_s": round(float(np.mean(sys_s)), 3), "minor_faults": int(np.mean(faults)),
+      "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
       "top_ops": ops,
   }
 
@@ -321,17 +333,21 @@ def main() -> None:
       cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{step}:{variant}", "--scale", args.scale,
              "--student", args.student, "--batches", str(args.batches), "--repeats", str(args.repeats),
              "--workdir", args.workdir] + (["--profile", os.path.abspath(args.profile)] if args.profile else [])
-      p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+      c_env = dict(env)
+      if variant == "default_malloc":
+        c_env.pop("GLIBC_TUNABLES", None)
+        c_env["MAMBAKD_MALLOC_TUNABLES"] = "0"
+      p = subprocess.run(cmd, env=c_env, capture_output=True, text=True)
       line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
       if p.returncode != 0 or not line:
-        print(f"{step:8s} {variant:9s} FAILED (rc {p.returncode}): {p.stderr.strip().splitlines()[-1:]}", flush=True)
+        print(f"{step:8s} {variant:14s} FAILED (rc {p.returncode}): {p.stderr.strip().splitlines()[-1:]}", flush=True)
         continue
       r = json.loads(line[0][len("RESULT "):])
       r["machine"] = lim
       rows.append(r)
       pct = 100 * r["achieved_gflops"] / lim["matmul_gflops"] if lim["matmul_gflops"] else 0.0
-      print(f"{step:8s} {variant:9s} step {r['step_s']:7.3f} s | compile <= {r['compile_s_max']:6.1f} s | "
-            f"peak RSS {r['peak_rss_gb']:5.2f} GB | rungs {sorted(int(v) for v in r['rungs'])} | "
+      print(f"{step:8s} {variant:14s} step {r['step_s']:7.3f} s | compile <= {r['compile_s_max']:6.1f} s | "
+            f"peak RSS {r['peak_rss_gb']:5.2f} GB | sys {r['sys_s']:.2f} s, {r['minor_faults']} faults | rungs {sorted(int(v) for v in r['rungs'])} | "
             f"{r['achieved_gflops']:6.2f} GFLOP/s ({pct:.1f} % of matmul peak), {r['achieved_gbs']:6.2f} GB/s | "
             f"objects {[v['objects'] for v in r['rungs'].values()]}", flush=True)
       ops = r.get("top_ops") or {}
@@ -342,7 +358,7 @@ def main() -> None:
           print(f"    {kms:8.1f} ms x{kn:<6d} {k[:34]:34s} | {wms:8.1f} ms x{wn:<6d} {w[:40]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "fused_scan"):
+    for base in ("baseline", "fused_scan", "default_malloc"):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "
@@ -353,4 +369,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+  from mambakd_jax.hostmem import reexec_with_malloc_tunables
+  reexec_with_malloc_tunables()
   main()

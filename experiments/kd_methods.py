@@ -70,4 +70,6 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 if __name__ == "__main__":
+  from mambakd_jax.hostmem import reexec_with_malloc_tunables
+  reexec_with_malloc_tunables()
   sys.exit(main())

@@ -366,4 +366,6 @@ def _run(config, workdir: str, mode: str) -> None:
 
 
 if __name__ == "__main__":
+  from mambakd_jax.hostmem import reexec_with_malloc_tunables
+  reexec_with_malloc_tunables()   # before any work: glibc reads its tunables at process start
   app.run(main, flags_parser=parse_flags)
