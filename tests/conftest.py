@@ -31,3 +31,16 @@ def _shared_compilation_cache() -> None:
 
 
 _shared_compilation_cache()
+
+
+def _malloc_tunables() -> None:
+  """xdist workers and the `main` subprocesses start with the glibc malloc tunables that
+  `python -m mambakd_jax.main` re-executes itself with (mambakd_jax/hostmem.py): set here, in the
+  controller, before the workers are spawned."""
+  from mambakd_jax.hostmem import malloc_env
+  env = malloc_env()
+  if env is not None:
+    os.environ["GLIBC_TUNABLES"] = env["GLIBC_TUNABLES"]
+
+
+_malloc_tunables()
