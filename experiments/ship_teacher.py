@@ -44,6 +44,10 @@ def _strip_local_paths(root: str) -> None:
         f.write("Checkpoint commit was successful.\n")
 
 
+# Metrics recorded from an evaluation: nuScenes (mAP, NDS) or the Livox AP on custom data (no NDS).
+_RECORDED = ("metric", "mAP", "NDS", "per_class_ap", "num_samples")
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--workdir", required=True, help="the trained stage dir (holds checkpoints/ and config.json)")
@@ -63,6 +67,9 @@ def main(argv=None) -> int:
     cfg = ml_collections.ConfigDict(json.load(f))
   step, variables = pipeline.restore_model(cfg, a.workdir)
   variables = jax.device_get(variables)
+  with Checkpointer(os.path.join(a.workdir, "checkpoints"), async_save=False) as ck:
+    newest = ck.newest_meta()
+  history = (newest[1].get("history") if newest else None) or []   # the run's periodic validations
   data_dir = a.data_dir or os.path.dirname(os.path.abspath(a.workdir))
   _, val_ds = pipeline.datasets(cfg, data_dir)
   t0 = time.time()
@@ -79,16 +86,17 @@ def main(argv=None) -> int:
   record = {
       "step": int(step), "name": str(cfg.name), "scale": str(cfg.scale), "seed": int(cfg.train.seed),
       "commands": [
-          "python -m mambakd_jax.main --config configs/teacher.py --mode train --workdir "
+          f"python -m mambakd_jax.main --config configs/teacher.py{'' if cfg.scale == 'demo' else ':' + cfg.scale} "
+          "--mode train --workdir "
           f"{os.path.dirname(a.workdir.rstrip('/'))} --config.train.steps={int(cfg.train.steps)} "
           f"--config.train.eval_every_epochs={int(cfg.train.eval_every_epochs)} "
           f"--config.train.ckpt_every_steps={int(cfg.train.ckpt_every_steps)}",
           "python experiments/ship_teacher.py " + " ".join(argv if argv is not None else sys.argv[1:])],
       "commit": _commit(), "date": common.now(), "machine": common.machine(),
       "eval_seconds": round(time.time() - t0, 1),
-      "val": {k: full[k] for k in ("mAP", "NDS", "per_class_ap", "num_samples")},
-      "check": {"max_samples": a.check_samples, **{k: check[k] for k in ("mAP", "NDS", "per_class_ap",
-                                                                         "num_samples")}},
+      "val": {k: full[k] for k in _RECORDED if k in full},
+      "check": {"max_samples": a.check_samples, **{k: check[k] for k in _RECORDED if k in check}},
+      "history": history,
   }
   with open(os.path.join(tmp, "metrics.json"), "w") as f:
     json.dump(record, f, indent=2, sort_keys=True)

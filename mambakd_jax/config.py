@@ -7,7 +7,9 @@ A config file calls `make_config(arg, **pruning)` and returns it, e.g. `configs/
 
 `arg` picks the scale: "demo" (default: the embedded synthetic dataset, tiny widths, runs on a laptop
 CPU), "nuscenes" (the paper's nuScenes geometry and widths), "livox" (the custom/Livox format with
-the paper's 3 classes), "tiny" (unit tests). Pruning multipliers follow the paper's Table
+the paper's 3 classes at the demo's widths and grid: by default the embedded Livox-Legged-like world,
+runs on a laptop CPU), "livox_paper" (the custom format at the paper's widths on a 76.8 m grid, for
+real Livox-Legged-like data on an accelerator), "tiny" (unit tests). Pruning multipliers follow the paper's Table
 ("Model Compression Results"): width = channels of 3DB / BB / DH, depth = number of Mamba layers
 of the 3DB; the BEV backbone depth is fixed. How each multiplier maps to concrete layer counts is
 decided in `apply_pruning` and documented there.
@@ -25,7 +27,11 @@ NUSCENES_CLASSES = (
     "barrier", "motorcycle", "bicycle", "pedestrian", "traffic_cone",
 )
 LIVOX_CLASSES = ("Pedestrian", "Car", "Motorcyclist")
-SCALES = ("demo", "nuscenes", "livox", "tiny")
+SCALES = ("demo", "nuscenes", "livox", "livox_paper", "tiny")
+# Scales whose models are the paper's with every channel count divided (`_demo_div`) and whose
+# schedules fit a laptop CPU.
+SMALL_SCALES = ("demo", "livox", "tiny")
+CUSTOM_SCALES = ("livox", "livox_paper")   # the custom (Livox-style) data format, 3 classes
 
 
 _REQUIRED = object()
@@ -120,11 +126,12 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.synthetic.azimuth_steps = 512
     d.synthetic.objects_per_scene = 12
     d.synthetic.workers = 1
-  if scale == "livox":
+  if scale in CUSTOM_SCALES:
     d.name = "custom"
     d.class_names = list(LIVOX_CLASSES)
     d.max_sweeps = 1
     d.val_split = "test"            # the world's splits (ImageSets/train.txt, test.txt)
+  if scale == "livox_paper":
     # Geometry for a legged robot with Mid-360s (40 m range at 10 % reflectivity): a 76.8 m square
     # around the robot and 8 m of height from 3 m below the sensors (ground at ~ -0.7 m) to 5 m above;
     # at 0.3 x 0.3 x 0.25 m the grid is 256 x 256 x 32 (z: 32 cells, as the nuScenes grid the
@@ -135,6 +142,20 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.max_voxels = 12_000          # measured: <= 5.3k occupied voxels per frame (before augmentation)
     d.capacity_buckets = [0.5, 1.0]  # 6,144 for frames of <= 3,072 voxels (2x headroom), else 12,000
     d.max_boxes = 64               # ~8 labelled objects per frame (paper: 7.8) + GT sampling
+  if scale == "livox":
+    # The demo's grid (128 x 128 x 16 cells of 0.4 x 0.4 x 0.25 m, the window shapes of the demo
+    # models) around the robot: 51.2 m square, z from 0.5 m below the ground (~ -0.7 m in the robot
+    # frame) to 2.8 m above the top sensor.
+    d.point_cloud_range = [-25.6, -25.6, -1.2, 25.6, 25.6, 2.8]
+    d.voxel_size = [0.4, 0.4, 0.25]
+    # Measured on the default world, 2 augmented epochs of the 192 training frames: <= 26.7k points
+    # and <= 5,344 voxels (median 3,529) and <= 18 boxes per sample (mean 11.6; test frames 9.6).
+    d.max_points = 32_000
+    d.max_voxels = 6_144
+    d.capacity_buckets = []        # one static shape: every rung would be one more compile per step
+    d.max_boxes = 32
+    d.augment.fade_epochs = 1
+  if scale in CUSTOM_SCALES:
     d.augment.gt_sampling = True
     d.augment.sample_groups = {"Pedestrian": 2, "Car": 2, "Motorcyclist": 4}
     # The embedded Livox-Legged-like world (data/livox_world.py), generated into <workdir>/data
@@ -148,6 +169,8 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.livox_world.points_per_second = 200_000
     d.livox_world.frame_dt = 0.5             # s between the frames of a scene
     d.livox_world.place_radius = 35.0        # objects / clutter within this distance of the robot
+    if scale == "livox":
+      d.livox_world.place_radius = 26.0      # the grid's half extent (labels outside it are dropped)
     d.livox_world.objects_per_scene = 10.0   # mean annotated objects placed per scene
     d.livox_world.min_points = 3             # returns needed to label an object
     d.livox_world.workers = 2
@@ -155,15 +178,15 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
 
 
 def _demo_div(scale: str) -> int:
-  """Demo scale: the paper's architecture with every channel count divided by 4 (tiny: by 8),
-  windows / groups fitted to the 128 x 128 x 16 synthetic grid; 1 at the paper's scales."""
-  return {"demo": 4, "tiny": 8}.get(scale, 1)
+  """Demo and livox scales: the paper's architecture with every channel count divided by 4 (tiny: by 8),
+  windows / groups fitted to their 128 x 128 x 16 grid; 1 at the paper's scales."""
+  return {"demo": 4, "livox": 4, "tiny": 8}.get(scale, 1)
 
 
 def _vfe_config(scale: str) -> ml_collections.ConfigDict:
   v = ml_collections.ConfigDict()
   v.num_filters = [128, 128]
-  if scale in ("demo", "tiny"):
+  if scale in SMALL_SCALES:
     div = _demo_div(scale)
     v.num_filters = [128 // div, 128 // div]
   return v
@@ -207,7 +230,7 @@ def _backbone3d_config(scale: str) -> ml_collections.ConfigDict:
   b.conv_strides = [[1, 1, 1], [2, 1, 1], [2, 1, 1], [2, 1, 1]]
   b.conv_out_channels = 128
   b.conv_out_stride = [2, 1, 1]
-  if scale in ("demo", "tiny"):
+  if scale in SMALL_SCALES:
     div = _demo_div(scale)
     b.feature_dim = 128 // div
     b.window_shapes = [[8, 8, 16], [8, 8, 8], [8, 8, 4], [8, 8, 2]]
@@ -240,7 +263,7 @@ def _bev_config(scale: str) -> ml_collections.ConfigDict:
   bev.num_filters = [128, 128, 256]
   bev.upsample_strides = [0.5, 1, 2]
   bev.num_upsample_filters = [128, 128, 128]
-  if scale in ("demo", "tiny"):
+  if scale in SMALL_SCALES:
     div = _demo_div(scale)
     bev.num_filters = [128 // div, 128 // div, 256 // div]
     bev.num_upsample_filters = [128 // div] * 3
@@ -279,7 +302,7 @@ def _head_config(scale: str) -> ml_collections.ConfigDict:
   h.center_code_weights = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, 1.0, 1.0]
   h.center_loss_weights = {"cls": 1.0, "loc": 0.25}
   h.center_score_thresh = 0.1
-  if scale in ("demo", "tiny"):
+  if scale in SMALL_SCALES:
     div = _demo_div(scale)
     h.hidden_channel = 128 // div
     h.ffn_channel = 256 // div
@@ -330,7 +353,7 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   # Forward in "bfloat16" (activations) with float32 params / optimiser state (train/loop.py
   # `mixed_precision`), for accelerators; "float32" everywhere by default.
   t.compute_dtype = "float32"
-  if scale in ("demo", "tiny"):
+  if scale in SMALL_SCALES:
     # Demo: the student schedule of the default `run` (with the shipped teacher): 200 steps (4.4 epochs),
     # the shortest after which the students detect and KD showed on mAP (3 seeds, docs/results.md); 19-21
     # min end to end measured on a 2-core VM with an empty XLA cache, 12 min with a warm one (README "What
@@ -343,6 +366,8 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
     t.ckpt_every_steps = 50
     t.log_every_steps = 5
     t.eval_every_epochs = 2
+  if scale == "livox":
+    t.eval_every_epochs = 1         # 96 steps per epoch of the world's 192 training frames: the curve
   if scale == "tiny":
     t.batch_size = 2
     t.epochs = 1
@@ -421,12 +446,14 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.eval.livox_min_precision = 0.1
   c.eval.latency_runs = 20
   c.eval.latency_warmup = 3
-  if scale in ("demo", "tiny"):
+  if scale in SMALL_SCALES:
     c.eval.latency_runs = 5         # CPU demo: a median of 5 batch-1 runs is enough to compare models
     c.eval.latency_warmup = 1
-  if scale == "demo":
-    c.teacher.ckpt = "builtin:teacher_demo"   # trained by the recipe below (README "What the main job does")
-    c.teacher.train_steps = 400     # the recipe of the shipped demo teacher (experiments/ship_teacher.py)
+  if scale in ("demo", "livox"):
+    # Trained by the recipe below (README "What the main job does", "Data"), shipped by
+    # experiments/ship_teacher.py; used when the run's teacher model and data config are its own.
+    c.teacher.ckpt = f"builtin:teacher_{scale}"
+    c.teacher.train_steps = 400     # the recipe of the shipped teacher
     c.teacher.train_lr = 0.003
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table

@@ -424,7 +424,7 @@ class TeacherStage(NamedTuple):
   variables: Dict[str, Any]
   dir: str                              # <workdir>/teacher: its checkpoints or its evaluation cache
   eval_tag: str
-  history: Optional[list]               # validation history when trained here, None when loaded
+  history: Optional[list]               # validation history of its training (here, or a shipped one's)
 
 
 BUILTIN = "builtin:"
@@ -452,6 +452,16 @@ def shipped_differences(t_cfg, ckpt_dir: str) -> list:
   return [k for k in keys if not k.startswith(_SHIP_IGNORED) and old.get(k) != new.get(k)]
 
 
+def shipped_history(ckpt_dir: str) -> Optional[list]:
+  """The validation history a shipped teacher's training recorded (`<ckpt_dir>/metrics.json`, written
+  by experiments/ship_teacher.py), or None (another checkpoint, or none recorded)."""
+  try:
+    with open(os.path.join(ckpt_dir, "metrics.json")) as f:
+      return json.load(f).get("history") or None
+  except (OSError, ValueError):
+    return None
+
+
 def teacher_stage(config, workdir: str, train_ds, val_ds) -> TeacherStage:
   """The frozen teacher of `config`: loaded from `config.teacher.ckpt` (checked against the teacher
   config) or trained (resumably) in <workdir>/teacher. `builtin:<name>` names a teacher shipped in
@@ -473,7 +483,8 @@ def teacher_stage(config, workdir: str, train_ds, val_ds) -> TeacherStage:
     step, t_vars = restore_model(t_cfg, ckpt)
     _log(f"teacher: loaded step {step} from {ckpt}")
     os.makedirs(t_dir, exist_ok=True)
-    return TeacherStage(t_cfg, t_vars, t_dir, f"teacher-ckpt:{os.path.abspath(ckpt)}:{step}", None)
+    return TeacherStage(t_cfg, t_vars, t_dir, f"teacher-ckpt:{os.path.abspath(ckpt)}:{step}",
+                        shipped_history(ckpt))
   _log("stage: teacher")
   t_vars, t_res = train_detector(t_cfg, t_dir, train_ds, val_ds, desc="teacher")
   return TeacherStage(t_cfg, t_vars, t_dir, "teacher", t_res.history)

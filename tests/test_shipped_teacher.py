@@ -1,7 +1,8 @@
 """Teachers shipped in mambakd_jax/assets (`--config.teacher.ckpt=builtin:NAME`, made by
 experiments/ship_teacher.py): `pipeline.teacher_stage` loads one only when it was trained with the run's
 teacher model and data config, else trains; and, once mambakd_jax/assets/teacher_demo exists, it is the
-teacher of the main job's default config and its recorded validation mAP is re-computed."""
+teacher of the main job's default config (demo: teacher_demo, livox: teacher_livox) and its recorded validation mAP
+is re-computed."""
 
 import json
 import os
@@ -10,46 +11,61 @@ import pytest
 
 from mambakd_jax import pipeline
 
-SHIPPED = os.path.join(pipeline.ASSETS, "teacher_demo")
-needs_shipped = pytest.mark.skipif(not os.path.isdir(SHIPPED), reason="no shipped demo teacher yet")
+# scale -> the data-config key a changed world is detected by.
+SCALES = {"demo": "data.synthetic.scenes", "livox": "data.livox_world.scenes"}
 
 
-def _record():
-  with open(os.path.join(SHIPPED, "metrics.json")) as f:
+def _shipped(scale):
+  path = os.path.join(pipeline.ASSETS, f"teacher_{scale}")
+  if not os.path.isdir(path):
+    pytest.skip(f"no shipped {scale} teacher")
+  return path
+
+
+def _record(scale):
+  with open(os.path.join(_shipped(scale), "metrics.json")) as f:
     return json.load(f)
 
 
-@needs_shipped
-def test_shipped_teacher_is_the_default_teacher():
-  cfg = pipeline.load_config_file("student_h")
-  assert cfg.teacher.ckpt == pipeline.BUILTIN + "teacher_demo"
-  assert pipeline.shipped_differences(pipeline.teacher_config(cfg), SHIPPED) == []
-  with open(os.path.join(SHIPPED, "config.json")) as f:   # retraining in the run repeats its recipe
+@pytest.mark.parametrize("scale", sorted(SCALES))
+def test_shipped_teacher_is_the_default_teacher(scale):
+  shipped = _shipped(scale)
+  cfg = pipeline.load_config_file("student_h", scale)
+  assert cfg.teacher.ckpt == pipeline.BUILTIN + f"teacher_{scale}"
+  assert pipeline.shipped_differences(pipeline.teacher_config(cfg), shipped) == []
+  with open(os.path.join(shipped, "config.json")) as f:   # retraining in the run repeats its recipe
     shipped_train = json.load(f)["train"]
   assert shipped_train["steps"] == int(cfg.teacher.train_steps)
   assert shipped_train["lr"] == float(cfg.teacher.train_lr) == float(pipeline.teacher_config(cfg).train.lr)
-  size = sum(os.path.getsize(os.path.join(r, n)) for r, _, ns in os.walk(SHIPPED) for n in ns)
+  size = sum(os.path.getsize(os.path.join(r, n)) for r, _, ns in os.walk(shipped) for n in ns)
   assert size < 20 * 2 ** 20
 
 
-@needs_shipped
-def test_changed_data_trains_the_teacher_instead():
-  cfg = pipeline.load_config_file("student_h")
+@pytest.mark.parametrize("scale", sorted(SCALES))
+def test_changed_data_trains_the_teacher_instead(scale):
+  shipped = _shipped(scale)
+  cfg = pipeline.load_config_file("student_h", scale)
   t_cfg = pipeline.teacher_config(cfg)
-  t_cfg.data.synthetic.scenes = int(t_cfg.data.synthetic.scenes) + 1
-  assert pipeline.shipped_differences(t_cfg, SHIPPED) == ["data.synthetic.scenes"]
+  key = SCALES[scale]
+  sect, name = key.rsplit(".", 1)
+  node = t_cfg
+  for k in sect.split("."):
+    node = node[k]
+  node[name] = int(node[name]) + 1
+  assert pipeline.shipped_differences(t_cfg, shipped) == [key]
   # Fewer training frames or labels for the student do not make the teacher another one.
   t_cfg = pipeline.teacher_config(cfg)
   t_cfg.data.subset, t_cfg.data.labelled_fraction = 0.5, 0.5
-  assert pipeline.shipped_differences(t_cfg, SHIPPED) == []
+  assert pipeline.shipped_differences(t_cfg, shipped) == []
 
 
-@needs_shipped
 @pytest.mark.slow
-def test_shipped_teacher_recorded_validation_map(tmp_path):
-  rec = _record()
-  cfg = pipeline.teacher_config(pipeline.load_config_file("student_h"))
-  step, variables = pipeline.restore_model(cfg, SHIPPED)
+@pytest.mark.parametrize("scale", sorted(SCALES))
+def test_shipped_teacher_recorded_validation_map(tmp_path, scale):
+  shipped = _shipped(scale)
+  rec = _record(scale)
+  cfg = pipeline.teacher_config(pipeline.load_config_file("student_h", scale))
+  step, variables = pipeline.restore_model(cfg, shipped)
   assert step == rec["step"]
   _, val_ds = pipeline.datasets(cfg, str(tmp_path))
   n = int(rec["check"]["max_samples"])
@@ -110,3 +126,15 @@ def test_teacher_train_steps_is_the_teachers_own_schedule():
   assert int(pipeline.teacher_config(cfg).train.steps) == int(cfg.train.steps)
   cfg.teacher.train_lr = -1.0
   assert float(pipeline.teacher_config(cfg).train.lr) == float(cfg.train.lr)
+
+
+def test_shipped_history_read_from_the_record(tmp_path):
+  """A shipped teacher's recorded validation history (ship_teacher.py writes it) feeds the run's curves."""
+  assert pipeline.shipped_history(str(tmp_path)) is None          # no metrics.json
+  (tmp_path / "metrics.json").write_text(json.dumps({"step": 4}))
+  assert pipeline.shipped_history(str(tmp_path)) is None          # none recorded
+  hist = [{"epoch": 1, "step": 96, "mAP": 0.1}, {"epoch": 2, "step": 192, "mAP": 0.3}]
+  (tmp_path / "metrics.json").write_text(json.dumps({"step": 192, "history": hist}))
+  assert pipeline.shipped_history(str(tmp_path)) == hist
+  (tmp_path / "metrics.json").write_text("{not json")
+  assert pipeline.shipped_history(str(tmp_path)) is None
