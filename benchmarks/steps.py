@@ -336,7 +336,8 @@ def main() -> None:
       c_env = dict(env)
       if variant == "default_malloc":
         c_env.pop("GLIBC_TUNABLES", None)
-        c_env["MAMBAKD_MALLOC_TUNABLES"] = "0"
+        from mambakd_jax.hostmem import OPT_OUT
+        c_env[OPT_OUT] = "0"
       p = subprocess.run(cmd, env=c_env, capture_output=True, text=True)
       line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
       if p.returncode != 0 or not line:

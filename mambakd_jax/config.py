@@ -168,9 +168,9 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.livox_world.sensors = 3                # Mid-360s on the robot (top, front, rear)
     d.livox_world.points_per_second = 200_000
     d.livox_world.frame_dt = 0.5             # s between the frames of a scene
-    d.livox_world.place_radius = 35.0        # objects / clutter within this distance of the robot
-    if scale == "livox":
-      d.livox_world.place_radius = 26.0      # the grid's half extent (labels outside it are dropped)
+    # Objects / clutter within this distance of the robot: at `livox` the grid's half extent (+ 0.4 m);
+    # labels outside the grid's xy extent are dropped.
+    d.livox_world.place_radius = 26.0 if scale == "livox" else 35.0
     d.livox_world.objects_per_scene = 10.0   # mean annotated objects placed per scene
     d.livox_world.min_points = 3             # returns needed to label an object
     d.livox_world.workers = 2
@@ -355,10 +355,9 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   t.compute_dtype = "float32"
   if scale in SMALL_SCALES:
     # Demo: the student schedule of the default `run` (with the shipped teacher): 200 steps (4.4 epochs),
-    # the shortest after which the students detect and KD showed on mAP (3 seeds, docs/results.md); 19-21
-    # min end to end measured on a 2-core VM with an empty XLA cache, 12 min with a warm one (README "What
-    # the main job does"). --config.train.steps=8 is
-    # a smoke run of the whole pipeline; -1 trains `epochs` full epochs.
+    # the shortest after which the students detect and KD showed on mAP (3 seeds, docs/results.md); 15.2
+    # min end to end measured on a 2-core VM with an empty XLA cache (README "What the main job does").
+    # --config.train.steps=8 is a smoke run of the whole pipeline; -1 trains `epochs` full epochs.
     t.batch_size = 2
     t.epochs = 6
     t.steps = 200
