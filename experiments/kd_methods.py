@@ -6,7 +6,8 @@
 
 One teacher (seed 0) is trained (or, with --teacher-ckpt, loaded: a checkpoint folder or `builtin:<name>`
 of `mambakd_jax/assets/`, which must have been trained on this run's model and data config), then student-d without KD and with every KD method
-(FitNet, Mimic, FG, SparseKD, PointDistiller, itKD, ours) for each seed; all on the same data
+(FitNet, Mimic, FG, SparseKD, PointDistiller, itKD, ours, and ours on every common voxel instead of the
+box-aware ones: `ours_all`) for each seed; all on the same data
 subset. Writes `kd_methods.json` / `kd_methods.md` (mATE ... mAAE, mAP, NDS as mean ± std over
 seeds) into the workdir. Finished runs are cached in `<workdir>/<run>/seed<k>/result.json`, so an
 interrupted sweep resumes.
@@ -22,11 +23,14 @@ from typing import List, Optional
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 
-METHODS = ("none", "fitnet", "mimic", "fg", "sparsekd", "pointdistiller", "itkd", "ours")
+METHODS = ("none", "fitnet", "mimic", "fg", "sparsekd", "pointdistiller", "itkd", "ours", "ours_all")
+# Rows that are a KD method with other distill settings: name -> (method, config.distill overrides).
+VARIANTS = {"ours_all": ("ours", {"box_aware": False})}   # the naive variant: every common voxel
 LABELS = {"none": "Student model w/o KD", "fitnet": "Student model + FitNet", "mimic": "Student model + Mimic",
           "fg": "Student model + FG", "sparsekd": "Student model + SparseKD",
           "pointdistiller": "Student model + PointDistiller", "itkd": "Student model + itKD",
-          "ours": "Student model + Ours"}
+          "ours": "Student model + Ours",
+          "ours_all": "Student model + Ours, all common voxels (not box-aware)"}
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -53,7 +57,12 @@ def main(argv: Optional[List[str]] = None) -> int:
   for s in seeds:   # seed-major: an interrupted sweep leaves complete, paired seeds behind
     for m in methods:
       run = os.path.join(a.workdir, f"{a.student}_{m}", f"seed{s}")
-      results[m].append(common.distill_and_eval(s_cfg, t_cfg, teacher_dir, run, a, s, data_dir, m))
+      method, overrides = VARIANTS.get(m, (m, {}))
+      cfg = s_cfg
+      if overrides:
+        cfg = s_cfg.copy_and_resolve_references()
+        cfg.distill.update(overrides)
+      results[m].append(common.distill_and_eval(cfg, t_cfg, teacher_dir, run, a, s, data_dir, method))
       print(f"{m} seed {s}: mAP {results[m][-1]['mAP']:.4f} NDS {results[m][-1]['NDS']:.4f}", flush=True)
   rows, summary, header = common.metric_rows(
       results, {"teacher": "Teacher model w/o KD (seed 0)", **{m: LABELS[m] for m in methods}})
