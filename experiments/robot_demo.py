@@ -88,15 +88,29 @@ def random_init_artifact(config_name: str, scale: str, out_dir: str) -> str:
   return dexp.export_detector(cfg, variables, out_dir, random_init=True)
 
 
+def world_settings(metadata: Dict[str, Any]) -> Dict[str, float]:
+  """Place radius and objects per scene of the Livox world the detector's config trains on
+  (config.data.livox_world of its config and scale), else the world's own defaults."""
+  out = {"place_radius": 35.0, "objects_per_scene": 10.0}
+  try:
+    cfg = common.load_config(str(metadata.get("config_name", "")), str(metadata.get("scale", "")))
+    w = cfg.data.livox_world
+    out = {"place_radius": float(w.place_radius), "objects_per_scene": float(w.objects_per_scene)}
+  except (AttributeError, KeyError, ValueError, OSError, ImportError):
+    pass
+  return out
+
+
 def find_walk_scene(seed: int, frames: int, dt: float, corridor, sensors: int, pps: int,
-                    label_range, max_tries: int = 40) -> List[Dict[str, Any]]:
+                    label_range, place_radius: float = 35.0, objects_per_scene: float = 10.0,
+                    max_tries: int = 40) -> List[Dict[str, Any]]:
   """Frames of the first scene (index 0, 1, ...) where a pedestrian is in the corridor in some but
   not all frames (scenes are cheap to screen: only the object boxes, no ray casting)."""
   from mambakd_jax.data import livox_world as lw
   rig = lw.make_rig(seed, sensors)
   for idx in range(max_tries):
     rng = np.random.default_rng([seed, idx])
-    scene = lw.make_scene(rng, max(1, int(rng.poisson(10.0))), 35.0, (frames - 1) * dt)
+    scene = lw.make_scene(rng, max(1, int(rng.poisson(objects_per_scene))), place_radius, (frames - 1) * dt)
     ped = np.array([n == "Pedestrian" for n in scene.objs.names])
     n_stop = 0
     for k in range(frames):
@@ -108,8 +122,8 @@ def find_walk_scene(seed: int, frames: int, dt: float, corridor, sensors: int, p
       n_stop += safety.check_corridor(boxes, np.zeros(len(boxes), np.int64), ["Pedestrian"], corridor,
                                       classes=("Pedestrian",)).in_path
     if 0 < n_stop < frames and scene.speed > 0.2:
-      return lw.simulate_scene(seed, idx, frames=frames, frame_dt=dt, rig=rig, place_radius=35.0,
-                               objects_per_scene=10.0, points_per_second=pps, label_range=label_range,
+      return lw.simulate_scene(seed, idx, frames=frames, frame_dt=dt, rig=rig, place_radius=place_radius,
+                               objects_per_scene=objects_per_scene, points_per_second=pps, label_range=label_range,
                                min_points=3)
   raise RuntimeError(f"no walking scene with a pedestrian entering the corridor in {max_tries} tries")
 
@@ -117,11 +131,13 @@ def find_walk_scene(seed: int, frames: int, dt: float, corridor, sensors: int, p
 def walk(det, a, corridor, classes, untrained: bool) -> int:
   """The walking-sequence demo (module docstring)."""
   r = det.point_cloud_range
+  world = world_settings(det.metadata)
   frames = find_walk_scene(a.walk_seed, a.walk, a.walk_dt, corridor, a.walk_sensors, a.walk_pps,
-                           (r[0], r[1], r[3], r[4]))
+                           (r[0], r[1], r[3], r[4]), **world)
   det_classes = tuple(c for c in classes if c.lower() in {n.lower() for n in det.class_names})
   print(f"walking sequence: scene {frames[0]['id'][:4]} ({frames[0]['layout']}, robot "
-        f"{frames[0]['speed']:.2f} m/s), {len(frames)} frames every {a.walk_dt:.3f} s")
+        f"{frames[0]['speed']:.2f} m/s), {len(frames)} frames every {a.walk_dt:.3f} s, objects placed within "
+        f"{world['place_radius']:g} m")
   print(f"{'frame':<9} {'t (s)':>6} {'points':>7} {'ms':>7} {'dets':>5} {'stop(det)':>9} {'stop(GT)':>8}")
   rows = []
   for f in frames:

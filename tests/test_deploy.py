@@ -141,7 +141,9 @@ def test_detector_load_from_workdir(tmp_path, monkeypatch):
   # A distilled student's state: params = {"detector": ..., "projector": ...}.
   params = {"detector": variables["params"], "projector": {"w": jnp.ones((2,))}}
   state = TrainState.create(params, optax.sgd(0.1), jax.random.PRNGKey(1))
-  work = tmp_path / "work"
+  run = tmp_path / "run"          # a `--mode run` workdir: its distilled student is the product
+  work = run / "student_kd"
+  (run / "teacher" / "checkpoints").mkdir(parents=True)
   with Checkpointer(str(work / "checkpoints"), async_save=False) as ck:
     ck.save(7, state, {"note": "test"})
   cfg = ml_collections.ConfigDict({"name": "standin", "scale": "tiny", "data": {
@@ -170,6 +172,9 @@ def test_detector_load_from_workdir(tmp_path, monkeypatch):
   seen.clear()
   ddet.Detector.load(str(work), warmup=False)
   assert seen == {}
+  # The run's workdir loads the same artifact.
+  det_run = ddet.Detector.load(str(run), warmup=False)
+  assert seen == {} and det_run.metadata["checkpoint_step"] == 7
   with pytest.raises(ValueError, match="neither an exported artifact"):
     ddet.Detector.load(str(tmp_path))
 

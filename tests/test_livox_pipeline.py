@@ -146,3 +146,9 @@ def test_robot_demo_walking_sequence(tmp_path):
   g = np.array([f["stop_gt"] for f in frames])
   assert (w["tp"], w["fp"], w["fn"]) == (int((d & g).sum()), int((d & ~g).sum()), int((~d & g).sum()))
   assert os.path.getsize(png) > 10_000
+  # The walk places objects as the detector's own training world does (its config and scale).
+  from mambakd_jax.pipeline import load_config_file
+  w_cfg = load_config_file("student_h", "livox").data.livox_world
+  assert robot_demo.world_settings({"config_name": "student_h", "scale": "livox"}) == {
+      "place_radius": w_cfg.place_radius, "objects_per_scene": w_cfg.objects_per_scene}
+  assert robot_demo.world_settings(MD)["place_radius"] == 35.0   # not a livox config: the world's default

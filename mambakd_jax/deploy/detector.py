@@ -4,7 +4,8 @@
 metadata.json) or a training workdir: then `<workdir>/export` is used when it holds an artifact,
 otherwise the latest checkpoint of `<workdir>/checkpoints` is exported there first (this one path
 imports the model and checkpoint code; running an artifact needs only jax, numpy and
-`mambakd_jax.data.voxelize`).
+`mambakd_jax.data.voxelize`). The workdir of a whole `--mode run` (teacher/, student/,
+student_kd/) stands for the model it was run to make: its distilled student, `<workdir>/student_kd`.
 
 Per call (batch 1): the host crops the cloud to the point-cloud range, subsamples it to the
 artifact's `max_points` (seeded, uniform) if needed, voxelizes it, pads it, and runs the compiled
@@ -23,6 +24,8 @@ import numpy as np
 
 from mambakd_jax.data.voxelize import voxelize
 from mambakd_jax.deploy import export as dexport
+
+RUN_PRODUCT = "student_kd"   # what a `--mode run` workdir is loaded as: its distilled student
 
 
 class Detector:
@@ -67,13 +70,18 @@ class Detector:
       raise ValueError(f"Detector.load: {path} is not a directory")
     if dexport.is_artifact(path):
       return cls(*dexport.load_artifact(path), warmup=warmup)
-    out = export_dir or os.path.join(path, "export")
     ckpt_dir = os.path.join(path, "checkpoints")
+    if not os.path.isdir(ckpt_dir) and not dexport.is_artifact(os.path.join(path, "export")):
+      kd = os.path.join(path, RUN_PRODUCT)
+      if os.path.isdir(os.path.join(kd, "checkpoints")) or dexport.is_artifact(os.path.join(kd, "export")):
+        return cls.load(kd, config=config, export_dir=export_dir, platforms=platforms, warmup=warmup)
+    out = export_dir or os.path.join(path, "export")
     if dexport.is_artifact(out) and not _newer_checkpoint(ckpt_dir, out):
       return cls(*dexport.load_artifact(out), warmup=warmup)
     if not os.path.isdir(ckpt_dir):
       raise ValueError(f"Detector.load: {path} is neither an exported artifact "
-                       f"({dexport.MODEL_FILE} + {dexport.METADATA_FILE}) nor a workdir with checkpoints/")
+                       f"({dexport.MODEL_FILE} + {dexport.METADATA_FILE}) nor a workdir with checkpoints/ "
+                       f"(or a run workdir with {RUN_PRODUCT}/checkpoints/)")
     export_workdir(path, config=config, out_dir=out, platforms=platforms)
     return cls(*dexport.load_artifact(out), warmup=warmup)
 
