@@ -187,7 +187,9 @@ def main(argv: Optional[List[str]] = None) -> int:
   p.add_argument("--corridor-width", type=float, default=1.5)
   p.add_argument("--corridor-length", type=float, default=8.0)
   p.add_argument("--classes", default="pedestrian", help="comma list of classes that stop the robot")
-  p.add_argument("--score-thresh", type=float, default=0.3)
+  p.add_argument("--score-thresh", type=float, default=None,
+                 help="keep detections scoring at least this (default: the detector's best-F1 threshold of the "
+                      "stop classes on its validation split, from the artifact's metadata, else 0.3)")
   p.add_argument("--repeats", type=int, default=5, help="timed runs per frame (after the warm-up)")
   p.add_argument("--out", help="write the per-frame results as JSON here")
   p.add_argument("--walk", type=int, default=0, metavar="N",
@@ -210,11 +212,18 @@ def main(argv: Optional[List[str]] = None) -> int:
   classes = tuple(c.strip() for c in a.classes.split(",") if c.strip())
   det_classes = tuple(c for c in classes if c.lower() in {n.lower() for n in det.class_names})
   corridor = safety.Corridor(a.corridor_width, a.corridor_length)
+  if a.score_thresh is None:
+    a.score_thresh = det.score_threshold(det_classes)
+    known = [c for c in det_classes if c.lower() in {k.lower() for k in det.operating_points}]
+    src = f"the validation best-F1 of {','.join(known)}" if known else "no operating point in the artifact: default"
+  else:
+    src = "--score-thresh"
   print(f"machine: {common.machine()}")
   print(f"detector: {det.metadata.get('config_name', '?')} ({det.metadata.get('scale', '?')}), "
         f"range {det.point_cloud_range}, max points {det.max_points}, classes {det.class_names}"
         + ("  [UNTRAINED weights: detections are meaningless, latency only]" if untrained else ""))
-  print(f"corridor: {corridor.width} m wide, {corridor.length} m long; stop classes {classes}")
+  print(f"corridor: {corridor.width} m wide, {corridor.length} m long; stop classes {classes}; "
+        f"score threshold {a.score_thresh:.3f} ({src})")
   if a.walk:
     return walk(det, a, corridor, classes, untrained)
   header = f"{'frame':<9} {'points':>7} {'in range':>8} {'first ms':>9} {'median ms':>9} {'dets':>5} {'stop(det)':>9} {'stop(GT)':>8} {'GT hits':>7}"

@@ -303,10 +303,10 @@ def _predict(config, workdir: str, points_path: str, pts, out: str, tmp: str) ->
 
 
 def mode_export(config, workdir: str) -> Dict[str, Any]:
-  from mambakd_jax.deploy.export import export_detector
+  from mambakd_jax.deploy.export import export_detector, operating_points_of
   variables, d, step = _load_variables(config, workdir, allow_fresh=False)
   out = export_detector(config, variables, os.path.join(workdir, "export"), checkpoint_step=int(step),
-                        source=os.path.abspath(d))
+                        source=os.path.abspath(d), **operating_points_of(d, int(step)))
   return {"mode": "export", "config": config.name, "checkpoint_dir": d, "step": step, "artifact": out}
 
 

@@ -150,9 +150,15 @@ def eval_config(config):
   return dataclasses.replace(base, class_range=tuple(min(float(c), half) for c in base.class_range))
 
 
+# Matching distance (m) of the per-class operating points on nuScenes-format data: the best-F1 score
+# thresholds an exported detector carries (deploy/); the Livox metric's 2 m, one of nuScenes' distances.
+OPERATING_DIST = 2.0
+
+
 def evaluate(config, variables, val_ds, max_samples: Optional[int] = None) -> Dict[str, Any]:
   """Metrics of `variables` on `val_ds` (eval mode, batch 1): the nuScenes metrics (mAP, NDS, per-class
-  AP) on nuScenes-format data, the Livox AP (`evaluate_custom`) on custom data."""
+  AP) on nuScenes-format data, the Livox AP (`evaluate_custom`) on custom data; both with
+  "operating_points", each class's best-F1 score threshold at 2 m centre distance."""
   from mambakd_jax.eval import export as ev_export
   from mambakd_jax.eval import nuscenes_metrics as nm
   if config.data.name == "custom":
@@ -173,11 +179,12 @@ def evaluate(config, variables, val_ds, max_samples: Optional[int] = None) -> Di
   transforms = ev_export.transforms_from_dataroot(root, version)
   sub = ev_export.detections_to_submission(dets, names, transforms, sample_tokens=list(dets))
   summary = nm.evaluate_nuscenes(root, version, str(config.data.val_split), sub, cfg=eval_config(config),
-                                 sample_tokens=None if max_samples is None else list(dets))
+                                 sample_tokens=None if max_samples is None else list(dets),
+                                 operating_dist=OPERATING_DIST)
   return {"mAP": float(summary["mean_ap"]), "NDS": float(summary["nd_score"]),
           "per_class_ap": {k: float(v) for k, v in summary["mean_dist_aps"].items()},
           "tp_errors": {k: float(v) for k, v in summary["tp_errors"].items()},
-          "num_samples": len(dets)}
+          "operating_points": summary["operating_points"], "num_samples": len(dets)}
 
 
 def evaluate_custom(config, variables, val_ds, max_samples: Optional[int] = None) -> Dict[str, Any]:
@@ -215,7 +222,7 @@ def evaluate_custom(config, variables, val_ds, max_samples: Optional[int] = None
                                                                 if c not in livox.PAPER_CLASS_ORDER]
   return {"metric": f"livox_ap@{res['dist_th']:g}m", "mAP": float(res["mAP"]),
           "per_class_ap": {c: float(res["ap"][c]) for c in order}, "num_gt": res["num_gt"],
-          "num_pred": res["num_pred"], "num_samples": len(dets)}
+          "num_pred": res["num_pred"], "operating_points": res["operating_points"], "num_samples": len(dets)}
 
 
 def variables_of(state) -> Dict[str, Any]:

@@ -160,11 +160,20 @@ def test_detector_load_from_workdir(tmp_path, monkeypatch):
     return _predict_fn({"params": v["params"]})
 
   monkeypatch.setattr(dexp, "detector_predict_fn", fake_predict_fn)
+  # The validation of step 7 (pipeline.evaluate) chose per-class operating points: the artifact carries them.
+  ops = {"car": {"score": 0.4, "precision": 0.8, "recall": 0.5, "f1": 0.62},
+         "pedestrian": {"score": 0.25, "precision": 0.5, "recall": 0.7, "f1": 0.58}}
+  with open(work / "eval.json", "w") as f:
+    json.dump({"key": "distill@7", "metrics": {"mAP": 0.3, "operating_points": ops}}, f)
+  assert dexp.operating_points_of(str(work), 8) == {}            # another step's evaluation: not used
   det = ddet.Detector.load(str(work))
   assert seen == {"config": "standin", "keys": ["params"]}
   assert dexp.is_artifact(str(work / "export"))
   md = json.load(open(work / "export" / dexp.METADATA_FILE))
   assert md["checkpoint_step"] == 7
+  assert md["operating_points"] == ops and det.operating_points == ops
+  assert det.score_threshold(["Pedestrian"]) == 0.25 and det.score_threshold() == 0.25
+  assert det.score_threshold(["car"]) == 0.4 and det.score_threshold(["bicycle"]) == 0.3
   ref = jax.jit(_predict_fn(variables))(*(inp[k] for k in dexp.INPUT_NAMES))
   got = det.raw(inp)
   np.testing.assert_allclose(got["boxes"], np.asarray(ref["boxes"]), atol=1e-6)

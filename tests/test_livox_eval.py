@@ -182,3 +182,50 @@ def test_table_format():
                   "mAP (%) |")
   assert t[2] == "| CenterPoint | **142** | 92.55 | 36.60 | 32.14 | 53.76 |"
   assert t[3] == "| Student-h (Ours) | 350 | **99.48** | **47.03** | **61.12** | **69.21** |"
+
+
+def _naive_f1_at(gb, gl, pb, ps, pl, cls, th, thresh):
+  """F1 of the detections of `cls` scoring >= thresh: greedy matching by descending score, each GT once."""
+  preds = sorted([(ps[i][j], i, j) for i in range(len(pb)) for j in range(len(pb[i]))
+                  if pl[i][j] == cls and ps[i][j] >= thresh], key=lambda p: -p[0])
+  npos = sum(int(np.sum(np.asarray(l) == cls)) for l in gl)
+  taken, tp = set(), 0
+  for _, i, j in preds:
+    cand = [(float(np.hypot(*(gb[i][k][:2] - pb[i][j][:2]))), k) for k in range(len(gb[i]))
+            if gl[i][k] == cls and (i, k) not in taken]
+    d, k = min(cand, default=(np.inf, None))
+    if d < th:
+      taken.add((i, k))
+      tp += 1
+  return 2 * tp / (len(preds) + npos) if len(preds) + npos else 0.0
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_operating_point_is_near_the_best_f1_threshold(seed):
+  """The best-F1 threshold keeps detections whose F1, recomputed by a naive loop, is the best F1 over
+  every possible threshold."""
+  rng = np.random.default_rng(300 + seed)
+  gb, gl, pb, ps, pl = _scene(rng, 12)
+  ps = [rng.permutation(len(s)) / max(1, len(s)) + rng.uniform(0, 1e-3, len(s)) for s in ps]
+  r = livox.evaluate_livox(gb, gl, pb, ps, pl, CLASSES, dist_th=2.0)
+  for c, name in enumerate(CLASSES):
+    op = r["operating_points"][name]
+    scores = sorted({float(s[j]) for i, s in enumerate(ps) for j in range(len(s)) if pl[i][j] == c})
+    best = max([_naive_f1_at(gb, gl, pb, ps, pl, c, 2.0, t) for t in scores] + [0.0])
+    got = _naive_f1_at(gb, gl, pb, ps, pl, c, 2.0, op["score"]) if op["f1"] > 0 else 0.0
+    assert got == pytest.approx(best, abs=1e-12), name
+    assert op["f1"] == pytest.approx(best, abs=1e-12), name
+    assert 0.0 <= op["precision"] <= 1.0 and 0.0 <= op["recall"] <= 1.0
+
+
+def test_operating_point_separates_true_from_false_detections():
+  """True detections score 0.6-0.9, false ones 0.1-0.5: the threshold keeps exactly the true ones."""
+  gb = [np.array([[0, 0, 0, 1, 1, 1, 0], [10, 0, 0, 1, 1, 1, 0], [0, 10, 0, 1, 1, 1, 0]], float)]
+  gl = [np.zeros(3, np.int64)]
+  pb = [np.r_[gb[0] + [0.3, 0, 0, 0, 0, 0, 0], [[20, 20, 0, 1, 1, 1, 0], [-20, 5, 0, 1, 1, 1, 0]]]]
+  ps = [np.array([0.9, 0.75, 0.6, 0.5, 0.1])]
+  pl = [np.zeros(5, np.int64)]
+  op = livox.evaluate_livox(gb, gl, pb, ps, pl, ("Pedestrian",))["operating_points"]["Pedestrian"]
+  assert op == pytest.approx({"score": 0.6, "precision": 1.0, "recall": 1.0, "f1": 1.0})
+  none = livox.evaluate_livox(gb, gl, [np.zeros((0, 7))], [np.zeros(0)], [np.zeros(0, np.int64)], ("Pedestrian",))
+  assert none["operating_points"]["Pedestrian"] == {"score": 1.0, "precision": 0.0, "recall": 0.0, "f1": 0.0}

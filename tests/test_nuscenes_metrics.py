@@ -259,6 +259,17 @@ def test_matches_devkit_predefined_split(db, tmp_path, seed):
     ref = mdl[(c, th)]
     for f in ("precision", "confidence") + nm.TP_METRICS:
       np.testing.assert_allclose(md[f], getattr(ref, f), atol=1e-9, err_msg=f"{c} {th} {f}")
+  # Best-F1 operating points at 2 m: the summary is unchanged, and each class's exact best F1 is at least
+  # the best F1 on the devkit's own 101-point precision / recall curve (up to its interpolation).
+  op = nm.evaluate_nuscenes(root, "v1.0-mini", "mini_val", path, operating_dist=2.0)
+  assert_summary_close(op, theirs)
+  for c in cfg.class_names:
+    p, r = np.asarray(mdl[(c, 2.0)].precision), np.asarray(mdl[(c, 2.0)].recall)
+    grid = float(np.max(np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)))
+    assert op["operating_points"][c]["f1"] >= grid - 0.03, c
+  assert max(o["f1"] for o in op["operating_points"].values()) > 0.1
+  with pytest.raises(ValueError, match="matching distances"):
+    nm.evaluate_boxes(gt.gt, pred, cfg, operating_dist=3.0)
 
 
 def test_matches_devkit_custom_split(db, tmp_path):

@@ -33,7 +33,8 @@ class Detector:
 
   Attributes:
     class_names, point_cloud_range, voxel_size, max_points, max_voxels, num_point_features:
-      from the artifact metadata.
+      from the artifact metadata. operating_points: {class: best-F1 score threshold, precision, recall}
+      on the validation split when the exported checkpoint was evaluated ({} otherwise).
     last_timing: {"preprocess_ms", "infer_ms", "total_ms"} of the latest call.
   """
 
@@ -45,6 +46,7 @@ class Detector:
     self.max_points = int(metadata["max_points"])
     self.max_voxels = int(metadata["max_voxels"])
     self.num_point_features = int(metadata["num_point_features"])
+    self.operating_points = dict(metadata.get("operating_points") or {})
     self.seed = int(seed)
     self._exported = exported
     self._fn = jax.jit(exported.call)
@@ -84,6 +86,15 @@ class Detector:
                        f"(or a run workdir with {RUN_PRODUCT}/checkpoints/)")
     export_workdir(path, config=config, out_dir=out, platforms=platforms)
     return cls(*dexport.load_artifact(out), warmup=warmup)
+
+  def score_threshold(self, classes: Optional[Sequence[str]] = None, default: float = 0.3) -> float:
+    """The score threshold for detecting `classes` (default: all): the lowest of their best-F1
+    thresholds on the validation split (metadata "operating_points", written at export when the
+    exported checkpoint had been evaluated), else `default`. Class names match case-insensitively."""
+    ops = {c.lower(): o for c, o in self.operating_points.items()}
+    want = [c.lower() for c in (classes if classes is not None else self.class_names)]
+    found = [float(ops[c]["score"]) for c in want if c in ops]
+    return min(found) if found else float(default)
 
   # ------------------------------------------------------------------ inference
   def preprocess(self, points: np.ndarray, intensity_scale: float = 1.0) -> Dict[str, np.ndarray]:
@@ -195,4 +206,5 @@ def export_workdir(workdir: str, *, config: Any = None, out_dir: Optional[str] =
   cfg = _load_config(workdir, config)
   step, variables = restore_variables(workdir)
   return dexport.export_detector(cfg, variables, out_dir or os.path.join(workdir, "export"), platforms,
-                                 checkpoint_step=int(step), source=os.path.abspath(workdir))
+                                 checkpoint_step=int(step), source=os.path.abspath(workdir),
+                                 **dexport.operating_points_of(workdir, int(step)))

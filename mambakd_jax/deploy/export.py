@@ -167,6 +167,23 @@ def export_detector(config: Any, variables: Mapping[str, Any], out_dir: str,
                            metadata_from_config(config, **extra_metadata), out_dir, platforms)
 
 
+def operating_points_of(workdir: str, step: int) -> Dict[str, Any]:
+  """Extra metadata from `<workdir>/eval.json` when it evaluated checkpoint `step`: {"operating_points":
+  {class: {"score", "precision", "recall", "f1"}}} (each class's best-F1 score threshold on the validation
+  split, `pipeline.evaluate`), else {} (no evaluation of that step: the artifact carries no thresholds)."""
+  path = os.path.join(workdir, "eval.json")
+  try:
+    with open(path) as f:
+      ev = json.load(f)
+  except (OSError, ValueError):
+    return {}
+  key = str(ev.get("key", ""))
+  ops = (ev.get("metrics") or {}).get("operating_points")
+  if not ops or key.rsplit("@", 1)[-1] != str(int(step)):
+    return {}
+  return {"operating_points": {str(c): {k: float(v) for k, v in o.items()} for c, o in ops.items()}}
+
+
 def is_artifact(path: str) -> bool:
   return os.path.isfile(os.path.join(path, MODEL_FILE)) and os.path.isfile(os.path.join(path, METADATA_FILE))
 

@@ -71,7 +71,9 @@ def evaluate_livox(gt_boxes: Sequence[np.ndarray], gt_labels: Sequence[np.ndarra
 
   Each argument is a list with one entry per sample (GT and predictions aligned by index).
   Returns {"ap": {class: AP}, "mAP": float, "num_gt": {class: n}, "num_pred": {class: n},
-  "dist_th": dist_th}. A class without GT gets AP 0 and still counts in mAP (as in nuScenes).
+  "dist_th": dist_th, "operating_points": {class: best-F1 score threshold and its precision / recall
+  (`nuscenes_metrics.f1_operating_point`)}}. A class without GT gets AP 0 and still counts in mAP
+  (as in nuScenes).
   """
   if len(gt_boxes) != len(pred_boxes):
     raise ValueError(f"{len(gt_boxes)} GT samples but {len(pred_boxes)} prediction samples")
@@ -82,11 +84,12 @@ def evaluate_livox(gt_boxes: Sequence[np.ndarray], gt_labels: Sequence[np.ndarra
   k = len(class_names)
   gt = _to_boxes(gt_boxes, gt_labels, None, k, "gt_boxes")
   pred = _to_boxes(pred_boxes, pred_labels, pred_scores, k, "pred_boxes")
-  ap = {}
+  ap, ops = {}, {}
   for c, name in enumerate(class_names):
     md = nm.accumulate(gt, pred, c, dist_th)
     ap[name] = nm.calc_ap(md, min_recall, min_precision)
-  return {"ap": ap, "mAP": float(np.mean(list(ap.values()))),
+    ops[name] = nm.f1_operating_point(gt, pred, c, dist_th)
+  return {"ap": ap, "mAP": float(np.mean(list(ap.values()))), "operating_points": ops,
           "num_gt": {n: int((gt["label"] == c).sum()) for c, n in enumerate(class_names)},
           "num_pred": {n: int((pred["label"] == c).sum()) for c, n in enumerate(class_names)},
           "dist_th": dist_th}

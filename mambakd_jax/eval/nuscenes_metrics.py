@@ -436,6 +436,33 @@ def _accumulate_prepared(cd: _ClassData, dist_th: float, half_period: bool
   return out
 
 
+NO_OPERATING_POINT = {"score": 1.0, "precision": 0.0, "recall": 0.0, "f1": 0.0}
+
+
+def _operating_point_prepared(cd: _ClassData, dist_th: float) -> Dict[str, float]:
+  n = len(cd.pred["score"])
+  if cd.n_gt == 0 or n == 0:
+    return dict(NO_OPERATING_POINT)
+  match, _ = greedy_resolve(*cd.pairs, n, cd.n_gt, dist_th)
+  tp = np.cumsum(match >= 0).astype(np.float64)
+  kept = np.arange(1, n + 1, dtype=np.float64)
+  score = np.asarray(cd.pred["score"], np.float64)
+  cut = np.r_[score[:-1] > score[1:], True]        # "score >= s" keeps whole groups of tied scores
+  f1 = np.where(cut, 2 * tp / (kept + cd.n_gt), -1.0)
+  i = int(np.argmax(f1))
+  if tp[i] == 0:
+    return dict(NO_OPERATING_POINT)
+  return {"score": float(score[i]), "precision": float(tp[i] / kept[i]), "recall": float(tp[i] / cd.n_gt),
+          "f1": float(f1[i])}
+
+
+def f1_operating_point(gt: np.ndarray, pred: np.ndarray, label: int, dist_th: float) -> Dict[str, float]:
+  """The score threshold of best F1 for one class: {"score", "precision", "recall", "f1"} of the
+  detections scoring >= "score", matched as `accumulate` does (greedy by descending score, BEV centre
+  distance < dist_th, each GT once). Without a true positive: NO_OPERATING_POINT (score 1.0, zeros)."""
+  return _operating_point_prepared(_prepare_class(gt, pred, label, dist_th), dist_th)
+
+
 def accumulate(gt: np.ndarray, pred: np.ndarray, label: int, dist_th: float,
                half_period: bool = False) -> Dict[str, np.ndarray]:
   """Devkit `accumulate` for one class and one threshold on filtered box arrays.
@@ -492,15 +519,19 @@ def check_max_boxes(pred: np.ndarray, num_samples: int, max_boxes: int) -> None:
 
 def evaluate_boxes(gt: np.ndarray, pred: np.ndarray, cfg: Optional[DetectionConfig] = None, *,
                    apply_filter: bool = True, bike_racks: Optional[np.ndarray] = None,
-                   return_metric_data: bool = False) -> Dict[str, Any]:
+                   return_metric_data: bool = False, operating_dist: Optional[float] = None) -> Dict[str, Any]:
   """Full nuScenes detection metrics from GT and prediction box arrays.
 
   gt, pred: BOX_DTYPE arrays (`ego_dist` and `num_pts` filled). With apply_filter the devkit's
   filters run on both. Returns the devkit's metrics_summary dict (label_aps, mean_dist_aps,
   mean_ap, label_tp_errors, tp_errors, tp_scores, nd_score, eval_time, cfg); with
-  return_metric_data also `metric_data` {(class, dist_th): dict of (101,) arrays}.
+  return_metric_data also `metric_data` {(class, dist_th): dict of (101,) arrays}; with
+  operating_dist (one of cfg.dist_ths) also `operating_points` {class: `f1_operating_point`} on the
+  filtered boxes at that distance (not part of the devkit's summary).
   """
   cfg = cfg or DetectionConfig()
+  if operating_dist is not None and float(operating_dist) not in [float(d) for d in cfg.dist_ths]:
+    raise ValueError(f"operating_dist {operating_dist} is not one of the matching distances {list(cfg.dist_ths)}")
   _validate_boxes(gt, "ground truth", cfg)
   _validate_boxes(pred, "predictions", cfg)
   if len(pred):
@@ -513,11 +544,14 @@ def evaluate_boxes(gt: np.ndarray, pred: np.ndarray, cfg: Optional[DetectionConf
   label_aps: Dict[str, Dict[float, float]] = {}
   label_tp: Dict[str, Dict[str, float]] = {}
   mdl = {}
+  ops = {}
   skip = set(cfg.tp_skip)
   for k, name in enumerate(cfg.class_names):
     half = name in cfg.half_period_classes
     label_aps[name] = {}
     cd = _prepare_class(gt, pred, k, max(cfg.dist_ths))
+    if operating_dist is not None:
+      ops[name] = _operating_point_prepared(cd, float(operating_dist))
     for th in cfg.dist_ths:
       md = _accumulate_prepared(cd, th, half)
       mdl[(name, th)] = md
@@ -534,6 +568,8 @@ def evaluate_boxes(gt: np.ndarray, pred: np.ndarray, cfg: Optional[DetectionConf
   out["cfg"] = cfg.serialize()
   if return_metric_data:
     out["metric_data"] = mdl
+  if operating_dist is not None:
+    out["operating_points"] = ops
   return out
 
 
@@ -811,15 +847,17 @@ def _check_sample_boxes(token: str, boxes: Any, cfg: DetectionConfig) -> List[Di
 def evaluate_nuscenes(dataroot: str, version: str, split: str, results: Any,
                       cfg: Optional[DetectionConfig] = None,
                       splits_json: Optional[str] = None,
-                      sample_tokens: Optional[Sequence[str]] = None) -> Dict[str, Any]:
+                      sample_tokens: Optional[Sequence[str]] = None,
+                      operating_dist: Optional[float] = None) -> Dict[str, Any]:
   """Loads GT and a submission and returns the metrics summary (plus 'meta'). `sample_tokens`: score
-  only these samples of the split (`NuScenesGT.subset`), e.g. the first N of a validation."""
+  only these samples of the split (`NuScenesGT.subset`), e.g. the first N of a validation.
+  `operating_dist`: see `evaluate_boxes`."""
   cfg = cfg or DetectionConfig()
   gt = load_nuscenes_gt(dataroot, version, split, cfg, splits_json)
   if sample_tokens is not None:
     gt = gt.subset(sample_tokens)
   pred, meta = load_predictions(results, gt, cfg)
-  out = evaluate_boxes(gt.gt, pred, cfg, bike_racks=gt.bike_racks)
+  out = evaluate_boxes(gt.gt, pred, cfg, bike_racks=gt.bike_racks, operating_dist=operating_dist)
   out["meta"] = dict(meta)
   return out
 
