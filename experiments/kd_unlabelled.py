@@ -61,7 +61,8 @@ def main(argv: Optional[List[str]] = None) -> int:
   seeds = common.parse_seeds(a.seeds)
   data_dir = a.workdir
   t_cfg = common.configure("teacher", a)
-  t_cfg.data.subset = a.labelled
+  if not a.teacher_ckpt:   # a teacher trained here sees the labelled frames only
+    t_cfg.data.subset = a.labelled
   s_base = common.configure(a.student, a)
   teacher_dir, teacher = common.frozen_teacher(p, a, t_cfg, s_base, data_dir)
   results = {"teacher": [teacher]}
