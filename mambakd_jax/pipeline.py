@@ -610,6 +610,9 @@ def validation_curves(histories: Mapping[str, Any], path: str, custom: bool = Fa
   runs = {k: v for k, v in histories.items() if v and any("mAP" in r for r in v)}
   if not runs:
     return None
+  ends = {k: max(float(r["epoch"]) for r in v if "mAP" in r) for k, v in runs.items()}
+  if len(set(ends.values())) > 1:   # e.g. a shipped teacher's own schedule: say so in the legend
+    runs = {f"{k} ({ends[k]:g} epochs)": v for k, v in runs.items()}
   title = "Validation mAP over training epochs" + (" (Livox AP, 2 m)" if custom else "")
   return plots.plot_validation_curve(runs, path, title=title)
 

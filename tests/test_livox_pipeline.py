@@ -110,6 +110,16 @@ def test_validation_curves_and_livox_table(tmp_path):
   assert p and os.path.getsize(p) > 10_000
   assert pipeline.validation_curves({"t": []}, str(tmp_path / "none.png")) is None
   from mambakd_jax.eval import plots
+  seen = []
+  orig = plots.plot_validation_curve
+  try:   # histories of different lengths (a shipped teacher's own schedule): the legend names each length
+    plots.plot_validation_curve = lambda runs, path, title: seen.append(sorted(runs)) or path
+    pipeline.validation_curves({"teacher": hist["teacher"] + [{"epoch": 5, "mAP": 0.4}], "student_h": hist["student_h"]},
+                               str(tmp_path / "mixed.png"))
+    pipeline.validation_curves(hist, str(tmp_path / "same.png"))
+  finally:
+    plots.plot_validation_curve = orig
+  assert seen == [["student_h (2 epochs)", "teacher (5 epochs)"], ["student_h", "student_h+KD", "teacher"]]
   q = plots.stop_timeline_plot([0, 1 / 3, 2 / 3], [False, True, True], [False, False, True],
                                [300.0, 310.0, 305.0], str(tmp_path / "stop.png"))
   assert os.path.getsize(q) > 10_000
