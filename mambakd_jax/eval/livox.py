@@ -86,9 +86,8 @@ def evaluate_livox(gt_boxes: Sequence[np.ndarray], gt_labels: Sequence[np.ndarra
   pred = _to_boxes(pred_boxes, pred_labels, pred_scores, k, "pred_boxes")
   ap, ops = {}, {}
   for c, name in enumerate(class_names):
-    md = nm.accumulate(gt, pred, c, dist_th)
+    md, ops[name] = nm.accumulate_with_operating_point(gt, pred, c, dist_th)
     ap[name] = nm.calc_ap(md, min_recall, min_precision)
-    ops[name] = nm.f1_operating_point(gt, pred, c, dist_th)
   return {"ap": ap, "mAP": float(np.mean(list(ap.values()))), "operating_points": ops,
           "num_gt": {n: int((gt["label"] == c).sum()) for c, n in enumerate(class_names)},
           "num_pred": {n: int((pred["label"] == c).sum()) for c, n in enumerate(class_names)},

@@ -463,6 +463,13 @@ def f1_operating_point(gt: np.ndarray, pred: np.ndarray, label: int, dist_th: fl
   return _operating_point_prepared(_prepare_class(gt, pred, label, dist_th), dist_th)
 
 
+def accumulate_with_operating_point(gt: np.ndarray, pred: np.ndarray, label: int, dist_th: float
+                                    ) -> Tuple[Dict[str, np.ndarray], Dict[str, float]]:
+  """(`accumulate`, `f1_operating_point`) of one class, its boxes gathered and paired once."""
+  cd = _prepare_class(gt, pred, label, dist_th)
+  return _accumulate_prepared(cd, dist_th, False), _operating_point_prepared(cd, dist_th)
+
+
 def accumulate(gt: np.ndarray, pred: np.ndarray, label: int, dist_th: float,
                half_period: bool = False) -> Dict[str, np.ndarray]:
   """Devkit `accumulate` for one class and one threshold on filtered box arrays.
