@@ -46,7 +46,8 @@ def machine() -> str:
     dev = f"{jax.default_backend()} x{jax.device_count()} ({jax.devices()[0].device_kind})"
   except Exception:  # jax missing or no backend: still describe the host
     dev = "unknown accelerator"
-  return f"{platform.node()} | {platform.processor() or platform.machine()} | {os.cpu_count()} cores | {dev}"
+  from mambakd_jax.bench import host
+  return f"{platform.node()} | {host.describe()} | {dev}"
 
 
 def now() -> str:

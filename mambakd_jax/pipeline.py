@@ -32,6 +32,7 @@ import ml_collections
 import numpy as np
 
 from mambakd_jax import fileio
+from mambakd_jax.bench import host
 from mambakd_jax.models.initialize import fast_init
 from mambakd_jax.train import loop, precompile, sharding
 from mambakd_jax.train import step as train_step
@@ -588,7 +589,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   dev = jax.devices()[0]
   device = f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{jax.device_count()} ({os.cpu_count()} host cpus)"
   result = {"mode": "run", "config": config.name, "scale": config.scale, "workdir": workdir,
-            "device": device, "seconds": round(time.time() - t0, 1),
+            "device": device, "host": host.cpu_info(), "seconds": round(time.time() - t0, 1),
             "models": rows}
   curve = validation_curves(histories, os.path.join(workdir, "validation_curve.png"),
                             custom=config.data.name == "custom")

@@ -78,6 +78,7 @@ def test_tiny_end_to_end_run(tmp_path):
     assert glob.glob(str(wd / d / "checkpoints" / "*")), d
     assert (wd / d / "metrics.jsonl").exists() and (wd / d / "config.json").exists()
   assert (wd / "results.json").exists() and (wd / "data").is_dir()
+  assert out["host"]["cores"] >= 1 and out["host"]["model"]   # which machine the numbers came from
   # Re-running resumes: no training step is repeated, the cached evaluations are reused.
   r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
   assert r.returncode == 0, r.stderr[-4000:]
