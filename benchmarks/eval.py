@@ -24,6 +24,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from mambakd_jax.eval import nuscenes_metrics as nm  # noqa: E402
+from mambakd_jax.bench import host  # noqa: E402
 
 
 def make_input(num_samples: int, boxes: int, seed: int = 0):
@@ -125,7 +126,7 @@ def main() -> None:
   ours_best, ours_cpu = min(ours_t), min(ours_c)
   lines = [
       f"nuScenes detection metrics: {a.samples} samples x {a.boxes} GT + {a.boxes} predictions",
-      f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+      f"machine: {host.describe()}, "
       f"Python {platform.python_version()}, numpy {np.__version__}",
       "",
       f"| {'implementation':<32} | {'wall (s)':>9} | {'CPU (s)':>9} | {'speed-up wall':>13} | "

@@ -17,13 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
+from mambakd_jax.bench import host  # noqa: E402
 FRAME = os.path.join(ROOT, "tests", "data", "mmdet3d_demo_nuscenes",
                      "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin")
 
@@ -80,7 +80,7 @@ def main() -> None:
     return
   import jax
   import numpy as np
-  print(f"machine: {platform.machine()} | {os.cpu_count()} CPUs | jax {jax.__version__} on "
+  print(f"machine: {host.describe()} | jax {jax.__version__} on "
         f"{jax.devices()[0].platform} | load avg {os.getloadavg()[0]:.1f} | frame {os.path.basename(FRAME)}",
         flush=True)
   env = dict(os.environ, MAMBAKD_XLA_CACHE="", MAMBAKD_NO_PROGRESS="1")

@@ -19,6 +19,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from mambakd_jax.bench import host  # noqa: E402
 
 
 def _machine() -> str:
@@ -28,7 +29,7 @@ def _machine() -> str:
     kind = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
   except Exception:  # pylint: disable=broad-except
     kind = "jax unavailable"
-  return f"{platform.node()} | {platform.processor() or platform.machine()} | {os.cpu_count()} cpus | {kind}"
+  return f"{platform.node()} | {host.describe()} | {kind}"
 
 
 def time_sampler(config, workdir: str, workers: int, batches: int) -> float:

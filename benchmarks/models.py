@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 
 from mambakd_jax.bench import complexity as cx  # noqa: E402
+from mambakd_jax.bench import host  # noqa: E402
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 FRAME = os.path.join(ROOT, "tests", "data", "mmdet3d_demo_nuscenes",
@@ -107,7 +108,7 @@ def main(argv=None):
 
   import jax
   lines = [f"# mambakd_jax model complexity ({time.strftime('%Y-%m-%d %H:%M')})",
-           f"machine: {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
+           f"machine: {platform.node()} | {host.describe()}; "
            f"jax {jax.__version__} on {jax.devices()[0].platform}:{jax.devices()[0].device_kind}"]
   pnames = [n for n in args.param_models.split(",") if n]
   ptab = params_table(pnames)

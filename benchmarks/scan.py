@@ -17,12 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import time
+
+from mambakd_jax.bench import host  # noqa: E402
 
 METHODS = ("sequential", "associative", "fused", "native", "auto")
 
@@ -126,7 +127,7 @@ def main() -> None:
 
   load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
   emit(f"selective_scan benchmark  B={args.batch} D={args.d_inner} N={args.d_state} float32")
-  emit(f"machine: {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
+  emit(f"machine: {host.describe()}, "
        f"jax {jax.__version__} backend={jax.default_backend()} "
        f"({jax.devices()[0].device_kind}), load avg at start {load[0]:.1f}")
   header = (f"{'L':>5} {'mode':8} {'method':22} {'min ms':>9} {'med ms':>9} {'x vs seq':>8} "

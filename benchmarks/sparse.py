@@ -28,7 +28,6 @@ import argparse
 import glob
 import math
 import os
-import platform
 import time
 import tracemalloc
 import warnings
@@ -41,6 +40,7 @@ import numpy as np
 from mambakd_jax.bench.complexity import jittered_sweeps
 from mambakd_jax.data.voxelize import voxelize, voxelize_jax
 from mambakd_jax.ops import sparse, window
+from mambakd_jax.bench import host  # noqa: E402
 
 PCR = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0]
 VS = [0.3, 0.3, 0.25]
@@ -199,7 +199,7 @@ Emit = Callable[[str], None]
 def describe_machine(emit: Emit) -> None:
   """Emits the machine / versions line."""
   load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
-  emit(f"machine: {platform.machine()} {platform.processor() or ''} | {os.cpu_count()} CPUs | "
+  emit(f"machine: {host.describe()} | "
        f"jax {jax.__version__} on {jax.devices()[0].platform} | numpy {np.__version__} | "
        f"load avg at start {load[0]:.1f}")
 

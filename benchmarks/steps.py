@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -46,6 +45,7 @@ import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
+from mambakd_jax.bench import host  # noqa: E402
 
 STEPS = ("teacher", "student", "kd")
 VARIANTS = ("baseline", "fused_scan", "current", "default_malloc")
@@ -323,7 +323,7 @@ def main() -> None:
     return
   import jax
   lim = machine_limits()
-  print(f"machine: {platform.machine()} | {os.cpu_count()} CPUs | jax {jax.__version__} on "
+  print(f"machine: {host.describe()} | jax {jax.__version__} on "
         f"{jax.devices()[0].platform} | load avg {os.getloadavg()[0]:.1f} | f32 matmul "
         f"{lim['matmul_gflops']} GFLOP/s, copy {lim['copy_gbs']} GB/s", flush=True)
   rows = []

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 
@@ -23,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from mambakd_jax.bench import host  # noqa: E402
 
 STAGES = ("vfe", "backbone3d", "bev", "full")
 
@@ -76,7 +76,7 @@ def main() -> None:
   variables = init_detector(cfg, jax.random.PRNGKey(0), batch)
   model = build_detector(cfg)
   rngs = {"dropout": jax.random.PRNGKey(1)}
-  print(f"machine: {platform.machine()} | {os.cpu_count()} CPUs | jax {jax.__version__} on "
+  print(f"machine: {host.describe()} | jax {jax.__version__} on "
         f"{jax.devices()[0].platform} | load avg {os.getloadavg()[0]:.1f}")
   print(f"{args.config} @ {args.scale} {' '.join(args.set)}: batch {bs}, voxel capacity {cfg.data.max_voxels} per sample, "
         f"{int(jnp.sum(batch['voxel_mask']))} real voxels in this batch")
