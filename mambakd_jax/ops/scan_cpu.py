@@ -20,7 +20,6 @@ import ctypes
 import functools
 import hashlib
 import os
-import platform
 import shutil
 import subprocess
 from typing import Optional, Tuple
@@ -28,6 +27,8 @@ from typing import Optional, Tuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mambakd_jax.bench import host
 
 __all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "library_path"]
 
@@ -40,20 +41,17 @@ DIR_ENV = "MAMBAKD_NATIVE_DIR"
 DISABLE_ENV = "MAMBAKD_NO_NATIVE"   # "1": never build or use the native kernel
 
 
-def _cpu_id() -> str:
-  try:
-    with open("/proc/cpuinfo") as f:
-      lines = [l for l in f if l.startswith(("model name", "flags"))]
-    return "".join(sorted(set(lines)))
-  except OSError:
-    return platform.processor()
+def _cpu_key() -> str:
+  """The CPU model and feature-flag key (-march=native builds for this CPU)."""
+  c = host.cpu_info()
+  return f"{c['model']}|{c['isa_key']}"
 
 
 def library_path(cxx: str) -> str:
   """Where the library for this source, compiler, flags and CPU lives."""
   with open(_SRC, "rb") as f:
     src = f.read()
-  key = hashlib.sha256(src + " ".join((cxx,) + _FLAGS).encode() + _cpu_id().encode()
+  key = hashlib.sha256(src + " ".join((cxx,) + _FLAGS).encode() + _cpu_key().encode()
                        + jax.ffi.include_dir().encode()).hexdigest()[:16]
   root = os.environ.get(DIR_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "mambakd_jax", "native")
   return os.path.join(root, f"scan_cpu-{key}.so")
