@@ -99,3 +99,35 @@ def test_native_skips_fully_masked_rows_exactly(reverse):
   for k, a, b in zip(names, g_n, g_s):
     scale = float(np.max(np.abs(np.asarray(b)))) + 1e-6
     np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=k)
+
+
+@pytest.mark.parametrize("softplus,with_d,with_mask,with_z,with_bias", [
+    (True, True, True, True, True), (True, False, False, False, False), (False, True, False, True, False),
+    (False, False, True, False, True)])
+def test_native_op_options_and_softplus_tails(softplus, with_d, with_mask, with_z, with_bias):
+  """The kernel applies the softplus (both tails: delta in [-30, 12]), the D skip and the mask itself;
+  every combination of the optional inputs matches the sequential reference, outputs and gradients."""
+  if not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  rng = np.random.default_rng(11)
+  x, mask = make_inputs(rng, 5, 75, 12, 16, with_mask=with_mask)
+  if softplus:
+    x["delta"] = rng.uniform(-30.0, 12.0, x["delta"].shape).astype(np.float32)
+  else:
+    x["delta"] = rng.uniform(0.01, 0.5, x["delta"].shape).astype(np.float32)  # dt > 0 without softplus
+    x["delta_bias"] = np.abs(x["delta_bias"]) * 0.1
+  names = ["u", "delta", "A", "B", "C"] + [k for k, on in (("D", with_d), ("z", with_z),
+                                                           ("delta_bias", with_bias)) if on]
+
+  def loss(method, *args):
+    kw = dict(zip(names, args))
+    out = selective_scan(**kw, delta_softplus=softplus, mask=mask, method=method)
+    return jnp.sum(jnp.sin(out)), out
+
+  res = {m: jax.jit(jax.value_and_grad(lambda *a, m=m: loss(m, *a), argnums=tuple(range(len(names))),
+                                       has_aux=True))(*[x[k] for k in names]) for m in ("sequential", "native")}
+  np.testing.assert_allclose(np.asarray(res["native"][0][1]), np.asarray(res["sequential"][0][1]),
+                             rtol=1e-4, atol=1e-5)
+  for k, a, b in zip(names, res["native"][1], res["sequential"][1]):
+    scale = float(np.max(np.abs(np.asarray(b)))) + 1e-6
+    np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=k)

@@ -315,40 +315,47 @@ def _rows_a(A, b):
 
 
 def _live_rows(keep):
-  """(b,) int32: 1 for rows with an unmasked position (None: every row); the native kernel skips the others."""
-  return None if keep is None else jnp.any(keep > 0, axis=1).astype(jnp.int32)
+  """(b,) int32: 1 for rows with an unmasked position; the native kernel skips the others."""
+  return jnp.any(keep > 0, axis=1).astype(jnp.int32)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(9, 10, 11))
-def _native_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
-  """As `_fused_full`, with the recurrence and its adjoint in the native kernel (`ops/scan_cpu.py`),
-  which skips fully masked rows itself."""
+@partial(jax.custom_vjp, nondiff_argnums=(7, 8))
+def _native_op(u, delta, A, B, C, D, keep, softplus, reverse):
+  """(recurrence + D u) * keep with dt = softplus(delta) * keep, forward and adjoint each one native
+  kernel (`ops/scan_cpu.py`), which skips fully masked rows itself. D (d,), keep (b, L) float 0 / 1."""
   from mambakd_jax.ops import scan_cpu
-  dt = _prep_dt(delta, delta_bias, keep, softplus)
-  y, _ = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse, _live_rows(keep))
-  return _epilogue(y, u, D, z, keep)
+  return scan_cpu.core_fwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep, _live_rows(keep), reverse,
+                           softplus)[0]
 
 
-def _native_full_fwd(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse, chunk):
+def _native_op_fwd(u, delta, A, B, C, D, keep, softplus, reverse):
   from mambakd_jax.ops import scan_cpu
-  dt = _prep_dt(delta, delta_bias, keep, softplus)
-  y_core, starts = scan_cpu.core_fwd(u, dt, _rows_a(A, u.shape[0]), B, C, reverse, _live_rows(keep))
-  return _epilogue(y_core, u, D, z, keep), (u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts)
+  y, starts = scan_cpu.core_fwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep, _live_rows(keep), reverse,
+                                softplus)
+  return y, (u, delta, A, B, C, D, keep, starts)
 
 
-def _native_full_bwd(softplus, reverse, chunk, res, g_out):
+def _native_op_bwd(softplus, reverse, res, g):
   from mambakd_jax.ops import scan_cpu
-  u, delta, A, B, C, D, z, delta_bias, keep, y_core, starts = res
-
-  def core(dt, dy):
-    du, ddt, d_a, d_b, d_c = scan_cpu.core_bwd(u, dt, _rows_a(A, u.shape[0]), B, C, dy, starts, reverse,
-                                               _live_rows(keep))
-    return du, ddt, (jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)), d_b, d_c
-
-  return _full_bwd(core, softplus, u, delta, A, B, C, D, z, delta_bias, keep, y_core, g_out)
+  u, delta, A, B, C, D, keep, starts = res
+  du, d_delta, d_a, d_b, d_c, d_d = scan_cpu.core_bwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep,
+                                                      _live_rows(keep), g, starts, reverse, softplus)
+  d_a = jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)
+  return du, d_delta, d_a, d_b, d_c, jnp.sum(d_d, axis=0), jnp.zeros_like(keep)
 
 
-_native_full.defvjp(_native_full_fwd, _native_full_bwd)
+_native_op.defvjp(_native_op_fwd, _native_op_bwd)
+
+
+def _native_full(u, delta, A, B, C, D, z, delta_bias, keep, softplus, reverse):
+  """As `_fused_full`, in the native kernel; the delta bias and the silu(z) gate around it are
+  differentiated by JAX."""
+  if delta_bias is not None:
+    delta = delta + delta_bias
+  D = jnp.zeros(u.shape[-1:], u.dtype) if D is None else D
+  keep = jnp.ones(u.shape[:2], u.dtype) if keep is None else keep
+  y = _native_op(u, delta, A, B, C, D, keep, softplus, reverse)
+  return y if z is None else y * jax.nn.silu(z)
 
 
 def fused_chunk(batch: int, length: int, d_state: int, d_inner: int) -> int:
@@ -497,8 +504,8 @@ def selective_scan(u: Array, delta: Array, A: Array, B: Array, C: Array,
     keep = None if mask is None else mask.astype(cdt)
     args = (cast(u), cast(delta), cast(A), cast(B), cast(C), cast(D), cast(z), cast(delta_bias), keep,
             bool(delta_softplus), bool(reverse))
-    # native skips fully masked rows itself (its chunk argument is unused); fused runs row slabs
-    y = _native_full(*args, 0) if method == "native" else _fused_skipping_empty_slabs(*args)
+    # native skips fully masked rows itself; fused runs row slabs
+    y = _native_full(*args) if method == "native" else _fused_skipping_empty_slabs(*args)
     return y.astype(u.dtype)
   dt = _prep_dt(cast(delta), cast(delta_bias), mask, bool(delta_softplus))
   uc, a, bc, cc = cast(u), cast(A), cast(B), cast(C)

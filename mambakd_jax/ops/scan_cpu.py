@@ -1,10 +1,12 @@
 """The selective-scan recurrence as a native XLA:CPU kernel (XLA FFI), built on first use.
 
-`csrc/scan_cpu.cc` holds two FFI handlers: the forward recurrence (which also returns the state
-entering every chunk of 64 steps) and its adjoint (the same math as `scan._fused_bwd`, each
-chunk's states and decays recomputed from its saved state). They keep one (d_inner, d_state)
-state per row in cache for the whole sequence and split rows over threads, so a step costs a few
-vector instructions instead of a dozen XLA kernels. `selective_scan(..., method="native")` uses
+`csrc/scan_cpu.cc` holds two FFI handlers: the forward op (dt = softplus(delta) * mask, the
+recurrence, the D skip and the mask on the output; it also returns the state entering every
+chunk of 64 steps) and its adjoint (the same math as `scan._fused_bwd` and the VJPs of the dt
+preparation and the epilogue, each chunk's dt, states and decays recomputed from its saved state).
+They keep one (d_inner, d_state) state per row in cache for the whole sequence and split rows
+over threads, so a step costs a few vector instructions instead of a dozen XLA kernels, and no
+dt array is written. `selective_scan(..., method="native")` uses
 them for float32, and so does "auto" on CPU whenever the library builds (else "auto" is "fused").
 
 The library is compiled once per source / compiler / CPU with the system C++ compiler
@@ -103,28 +105,29 @@ def _require():
 CHUNK = 64  # kChunk of csrc/scan_cpu.cc: steps between saved states
 
 
-def _live(live, rows: int):
-  return jnp.ones((rows,), jnp.int32) if live is None else jnp.asarray(live, jnp.int32)
-
-
-def core_fwd(u, dt, A, B, C, reverse: bool, live=None):
-  """(y (R, L, D), starts (R, ceil(L / CHUNK), N, D)): the recurrence's output and the state entering
-  each chunk (the backward's residual). u, dt (R, L, D), A (R, N, D) (state-major), B, C (R, L, N),
-  float32. live: optional (R,) int / bool; rows where it is 0 are skipped and output zeros (valid
-  only where such a row's dt is all 0, i.e. the row is fully masked)."""
+def core_fwd(u, delta, A, B, C, dskip, keep, live, reverse: bool, softplus: bool):
+  """(y (R, L, D), starts (R, ceil(L / CHUNK), N, D)): the op's output and the state entering each
+  chunk (the backward's residual). dt = softplus(delta) * keep (softplus False: delta * keep) and
+  y = (recurrence readout + dskip * u) * keep, all in the kernel. u, delta (R, L, D), A (R, N, D)
+  (state-major), B, C (R, L, N), dskip (D,), keep (R, L) 0 / 1, float32; live (R,) int32: rows where
+  it is 0 are skipped and output zeros (valid only where such a row's keep is all 0)."""
   _require()
   r, length, d = u.shape
   n = B.shape[-1]
   outs = (jax.ShapeDtypeStruct(u.shape, jnp.float32),
           jax.ShapeDtypeStruct((r, -(-length // CHUNK), n, d), jnp.float32))
   return jax.ffi.ffi_call("mambakd_scan_fwd", outs, vmap_method="sequential")(
-      u, dt, A, B, C, _live(live, r), reverse=np.int64(bool(reverse)))
+      u, delta, A, B, C, dskip, keep, jnp.asarray(live, jnp.int32),
+      reverse=np.int64(bool(reverse)), softplus=np.int64(bool(softplus)))
 
 
-def core_bwd(u, dt, A, B, C, dy, starts, reverse: bool, live=None):
-  """(du, ddt, dA, dB, dC) of sum(dy * y) for y = core_fwd(...)[0]; dA per row (R, N, D). Rows with
-  live == 0 get zero gradients (the caller's mask zeroes them anyway)."""
+def core_bwd(u, delta, A, B, C, dskip, keep, live, g, starts, reverse: bool, softplus: bool):
+  """(du, ddelta, dA (R, N, D), dB, dC, ddskip (R, D)) of sum(g * y) for y = core_fwd(...)[0]; dA and
+  ddskip per row. Rows with live == 0 get zero gradients."""
   _require()
-  outs = tuple(jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (u, dt, A, B, C))
+  r, _, d = u.shape
+  outs = tuple(jax.ShapeDtypeStruct(x.shape, jnp.float32) for x in (u, delta, A, B, C)) + (
+      jax.ShapeDtypeStruct((r, d), jnp.float32),)
   return jax.ffi.ffi_call("mambakd_scan_bwd", outs, vmap_method="sequential")(
-      u, dt, A, B, C, _live(live, u.shape[0]), dy, starts, reverse=np.int64(bool(reverse)))
+      u, delta, A, B, C, dskip, keep, jnp.asarray(live, jnp.int32), g, starts,
+      reverse=np.int64(bool(reverse)), softplus=np.int64(bool(softplus)))

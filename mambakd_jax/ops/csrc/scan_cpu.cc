@@ -1,20 +1,24 @@
-// Selective-scan recurrence for XLA:CPU, as two XLA FFI handlers (forward and backward).
+// Selective-scan op for XLA:CPU, as two XLA FFI handlers (forward and backward).
 //
-// Per row r, channel d, state n (A, dt, u, B, C already prepared; the caller handles the delta
-// bias / softplus / mask, the D skip and the silu(z) gate):
-//   h_t[d, n] = exp(dt_t[d] A[d, n]) h_{t-1}[d, n] + dt_t[d] u_t[d] B_t[n],   y_t[d] = sum_n C_t[n] h_t[d, n]
-// Shapes (row-major, float32): u, dt, y (R, L, D); B, C (R, L, N); A and dA (R, N, D).
+// Per row r, position t, channel d, state n (softplus != 0 applies the softplus to delta):
+//   dt_t[d] = softplus(delta_t[d]) keep_t      (or delta_t[d] keep_t)
+//   h_t[d, n] = exp(dt_t[d] A[d, n]) h_{t-1}[d, n] + dt_t[d] u_t[d] B_t[n]
+//   y_t[d] = (sum_n C_t[n] h_t[d, n] + Dskip[d] u_t[d]) keep_t
+// The caller adds a delta bias before and applies a silu(z) gate after. keep (R, L) is 0 / 1: a
+// masked position leaves the state as it is and outputs 0. Shapes (row-major, float32): u, delta, y
+// (R, L, D); B, C (R, L, N); A and dA (R, N, D); Dskip (D,), its gradient per row (R, D).
 // reverse != 0 runs the recurrence from t = L-1 down to 0. live (R,) int32: rows with live == 0
-// (all positions masked) are not computed; their outputs are written as zeros (exact: their dt is 0,
-// so h stays 0, and the caller zeroes their output and input gradients).
+// (all positions masked) are not computed; their outputs and gradients are written as zeros (exact:
+// their dt is 0, so h stays 0 and every output is multiplied by keep = 0).
 //
 // One (D, N) state per row stays in cache for the whole sequence; rows are split over threads.
 // The forward also writes the state entering every chunk of kChunk steps; the backward starts
-// from those, recomputes one chunk's states and decays into small buffers and runs the adjoint
-// recurrence over them (one exp per state update in each direction):
+// from those, recomputes one chunk's dt, states and decays into small buffers and runs the adjoint
+// recurrence over them (one exp per state update in each direction). With dy_t = g_t keep_t:
 //   G_t = C_t (x) dy_t + a_{t+1} G_{t+1},  q = G_t a_t h_{t-1}
-//   du_t = dt_t sum_n G_t B_t,  ddt_t = sum_n q A + u_t sum_n G_t B_t
-//   dB_t = sum_d G_t dt_t u_t,   dC_t = sum_d dy_t h_t,   dA = sum_t q dt_t
+//   du_t = dt_t sum_n G_t B_t + Dskip dy_t,  ddt_t = sum_n q A + u_t sum_n G_t B_t
+//   ddelta_t = ddt_t keep_t sigmoid(delta_t)   (ddt_t keep_t without softplus)
+//   dB_t = sum_d G_t dt_t u_t,   dC_t = sum_d dy_t h_t,   dA = sum_t q dt_t,   dDskip = sum_t dy_t u_t
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -50,6 +54,47 @@ inline float FastExp(float x) {
   p = p * r * r + r + 1.0f;
   const int32_t bits = (static_cast<int32_t>(k) + 127) << 23;
   return p * __builtin_bit_cast(float, bits);
+}
+
+// exp in double precision for x <= 0 (used on the D values of a step, not the D N state updates):
+// x = k ln2 + r, |r| <= ln2 / 2, Taylor to r^12 (error < 1e-15), 2^k from the exponent bits.
+// Below -700 it returns ~1e-304.
+inline double ExpNonPositive(double x) {
+  x = std::max(-700.0, std::min(0.0, x));
+  const double k = std::floor(x * 1.4426950408889634 + 0.5);
+  const double r = __builtin_fma(k, -1.9082149292705877e-10, __builtin_fma(k, -0.6931471803691238, x));
+  double p = 1.0 / 479001600.0;
+  p = p * r + 1.0 / 39916800.0;
+  p = p * r + 1.0 / 3628800.0;
+  p = p * r + 1.0 / 362880.0;
+  p = p * r + 1.0 / 40320.0;
+  p = p * r + 1.0 / 5040.0;
+  p = p * r + 1.0 / 720.0;
+  p = p * r + 1.0 / 120.0;
+  p = p * r + 1.0 / 24.0;
+  p = p * r + 1.0 / 6.0;
+  p = p * r + 0.5;
+  p = p * r + 1.0;
+  p = p * r + 1.0;
+  const int64_t bits = (static_cast<int64_t>(k) + 1023) << 52;
+  return p * __builtin_bit_cast(double, bits);
+}
+
+// softplus(x) = max(x, 0) + log1p(exp(-|x|)) (jax.nn.softplus), in double and rounded once to float:
+// with y = exp(-|x|) in (0, 1], log1p(y) = 2 atanh(s), s = y / (2 + y) <= 1/3, as its odd series
+// to s^31 (truncation < 1e-15, no cancellation for small y).
+inline float Softplus(float x) {
+  const double y = ExpNonPositive(-std::fabs(static_cast<double>(x)));
+  const double s = y / (2.0 + y), s2 = s * s;
+  double p = 1.0 / 31.0;
+  for (int j = 29; j >= 1; j -= 2) p = p * s2 + 1.0 / j;
+  return static_cast<float>(std::max(static_cast<double>(x), 0.0) + 2.0 * s * p);
+}
+
+// d softplus / dx = sigmoid(x), in double and rounded once to float.
+inline float Sigmoid(float x) {
+  const double e = ExpNonPositive(-std::fabs(static_cast<double>(x)));
+  return static_cast<float>(x >= 0.0f ? 1.0 / (1.0 + e) : e / (1.0 + e));
 }
 
 struct Dims {
@@ -94,18 +139,23 @@ inline int64_t TimeOf(int64_t step, int64_t length, bool reverse) {
   return reverse ? length - 1 - step : step;
 }
 
-// One forward step of row `r` at time t: h <- a h + x B; writes y_t (if y != nullptr). The state
-// and A are laid out (N, D), so every inner loop runs over the contiguous channel axis.
-inline void Step(const Dims& s, const float* __restrict u, const float* __restrict dt,
-                 const float* __restrict A, const float* __restrict B, const float* __restrict C,
-                 float* __restrict h, float* __restrict y, float* __restrict acc, int64_t r, int64_t t,
-                 float* __restrict decay = nullptr) {
-  const int64_t D = s.d, N = s.n;
-  const float* __restrict u_t = u + (r * s.length + t) * D;
-  const float* __restrict dt_t = dt + (r * s.length + t) * D;
-  const float* __restrict b_t = B + (r * s.length + t) * N;
-  const float* __restrict c_t = C + (r * s.length + t) * N;
-  const float* __restrict a_r = A + r * D * N;
+// dt_t = softplus(delta_t) keep_t (or delta_t keep_t) into dt, and dt_t u_t into du.
+inline void PrepareStep(int64_t D, const float* __restrict delta_t, const float* __restrict u_t, float keep,
+                        bool softplus, float* __restrict dt, float* __restrict dtu) {
+  if (softplus) {
+    for (int64_t di = 0; di < D; ++di) dt[di] = Softplus(delta_t[di]) * keep;
+  } else {
+    for (int64_t di = 0; di < D; ++di) dt[di] = delta_t[di] * keep;
+  }
+  for (int64_t di = 0; di < D; ++di) dtu[di] = dt[di] * u_t[di];
+}
+
+// One step of the recurrence for one row: h <- exp(dt A) h + (dt u) B, acc = sum_n C h. The state
+// and A are laid out (N, D), so every inner loop runs over the contiguous channel axis. With
+// `decay`, the step's exp(dt A) are stored there too.
+inline void Step(int64_t D, int64_t N, const float* __restrict dt, const float* __restrict dtu,
+                 const float* __restrict a_r, const float* __restrict b_t, const float* __restrict c_t,
+                 float* __restrict h, float* __restrict acc, float* __restrict decay = nullptr) {
   for (int64_t di = 0; di < D; ++di) acc[di] = 0.f;
   for (int64_t ni = 0; ni < N; ++ni) {
     const float bn = b_t[ni], cn = c_t[ni];
@@ -114,30 +164,26 @@ inline void Step(const Dims& s, const float* __restrict u, const float* __restri
     if (decay != nullptr) {
       float* __restrict dn = decay + ni * D;
       for (int64_t di = 0; di < D; ++di) {
-        const float a = FastExp(dt_t[di] * an[di]);
-        const float hv = a * hn[di] + dt_t[di] * u_t[di] * bn;
+        const float a = FastExp(dt[di] * an[di]);
+        const float hv = a * hn[di] + dtu[di] * bn;
         dn[di] = a;
         hn[di] = hv;
         acc[di] += hv * cn;
       }
     } else {
       for (int64_t di = 0; di < D; ++di) {
-        const float hv = FastExp(dt_t[di] * an[di]) * hn[di] + dt_t[di] * u_t[di] * bn;
+        const float hv = FastExp(dt[di] * an[di]) * hn[di] + dtu[di] * bn;
         hn[di] = hv;
         acc[di] += hv * cn;
       }
     }
-  }
-  if (y != nullptr) {
-    float* __restrict y_t = y + (r * s.length + t) * D;
-    for (int64_t di = 0; di < D; ++di) y_t[di] = acc[di];
   }
 }
 
 // The adjoint of one state index n at one step, over all channels: accumulates dA[n, :], the two
 // per-channel sums du_t / ddt_t need, and returns (dB_t[n], dC_t[n]).
 inline void AdjointState(int64_t D, float bn, float cn, const float* __restrict dt_t,
-                         const float* __restrict u_t, const float* __restrict dy_t,
+                         const float* __restrict dtu_t, const float* __restrict dy_t,
                          const float* __restrict an, const float* __restrict decay_n,
                          const float* __restrict ht, const float* __restrict hp,
                          float* __restrict cd, float* __restrict dan, float* __restrict sum_gb,
@@ -150,7 +196,7 @@ inline void AdjointState(int64_t D, float bn, float cn, const float* __restrict 
     sum_gb[di] += g * bn;
     sum_qa[di] += q * an[di];
     dan[di] += q * dt_t[di];
-    db += g * dt_t[di] * u_t[di];
+    db += g * dtu_t[di];
     dc += dy_t[di] * ht[di];
     cd[di] = a * g;
   }
@@ -158,78 +204,85 @@ inline void AdjointState(int64_t D, float bn, float cn, const float* __restrict 
   *dc_out = dc;
 }
 
-ffi::Error CheckShapes(ffi::Buffer<ffi::F32>& u, ffi::Buffer<ffi::F32>& dt, ffi::Buffer<ffi::F32>& A,
-                       ffi::Buffer<ffi::F32>& B, ffi::Buffer<ffi::F32>& C, Dims* s) {
+ffi::Error CheckShapes(ffi::Buffer<ffi::F32>& u, ffi::Buffer<ffi::F32>& delta, ffi::Buffer<ffi::F32>& A,
+                       ffi::Buffer<ffi::F32>& B, ffi::Buffer<ffi::F32>& C, ffi::Buffer<ffi::F32>& dskip,
+                       ffi::Buffer<ffi::F32>& keep, ffi::Buffer<ffi::S32>& live, Dims* s) {
   auto du = u.dimensions(), da = A.dimensions(), db = B.dimensions();
   if (du.size() != 3 || da.size() != 3 || db.size() != 3) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: u, A, B must be rank 3");
   }
   *s = Dims{du[0], du[1], du[2], db[2]};
-  if (dt.dimensions().size() != 3 || dt.element_count() != u.element_count() ||
+  if (delta.dimensions().size() != 3 || delta.element_count() != u.element_count() ||
       C.element_count() != B.element_count() || db[0] != s->rows || db[1] != s->length ||
       da[0] != s->rows || da[1] != s->n || da[2] != s->d) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: inconsistent shapes");
+  }
+  if (dskip.element_count() != s->d || keep.element_count() != s->rows * s->length ||
+      live.element_count() != s->rows) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "scan_cpu: Dskip must be (D,), keep (R, L) and live (R,)");
   }
   return ffi::Error::Success();
 }
 
 // Outputs y and the state entering every chunk of kChunk steps (R, ceil(L / kChunk), N, D), the
 // residual the backward starts from.
-ffi::Error CheckLive(ffi::Buffer<ffi::S32>& live, const Dims& s) {
-  if (live.element_count() != s.rows) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: live must have one entry per row");
-  }
-  return ffi::Error::Success();
-}
-
-ffi::Error ScanFwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::Buffer<ffi::F32> A,
-                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::S32> live,
-                       int64_t reverse, ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> starts) {
+ffi::Error ScanFwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> delta, ffi::Buffer<ffi::F32> A,
+                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::F32> dskip,
+                       ffi::Buffer<ffi::F32> keep, ffi::Buffer<ffi::S32> live, int64_t reverse,
+                       int64_t softplus, ffi::ResultBuffer<ffi::F32> y, ffi::ResultBuffer<ffi::F32> starts) {
   Dims s;
-  if (auto e = CheckShapes(u, dt, A, B, C, &s); e.failure()) return e;
-  if (auto e = CheckLive(live, s); e.failure()) return e;
+  if (auto e = CheckShapes(u, delta, A, B, C, dskip, keep, live, &s); e.failure()) return e;
   const int32_t* plive = live.typed_data();
-  const float *pu = u.typed_data(), *pdt = dt.typed_data(), *pa = A.typed_data();
-  const float *pb = B.typed_data(), *pc = C.typed_data();
+  const float *pu = u.typed_data(), *pde = delta.typed_data(), *pa = A.typed_data();
+  const float *pb = B.typed_data(), *pc = C.typed_data(), *pds = dskip.typed_data(), *pk = keep.typed_data();
   float* py = y->typed_data();
   float* ps = starts->typed_data();
-  const int64_t DN = s.d * s.n, chunks = (s.length + kChunk - 1) / kChunk;
+  const int64_t L = s.length, D = s.d, N = s.n, DN = s.d * s.n, chunks = (L + kChunk - 1) / kChunk;
   if (starts->element_count() != s.rows * chunks * DN) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: starts has the wrong size");
   }
-  ParallelRows(s.rows, s.length * DN, [&](int64_t r) {
+  const bool rev = reverse != 0, sp = softplus != 0;
+  ParallelRows(s.rows, L * DN, [&](int64_t r) {
     if (!plive[r]) {
-      std::fill(py + r * s.length * s.d, py + (r + 1) * s.length * s.d, 0.f);
+      std::fill(py + r * L * D, py + (r + 1) * L * D, 0.f);
       std::fill(ps + r * chunks * DN, ps + (r + 1) * chunks * DN, 0.f);
       return;
     }
-    std::vector<float> h(DN, 0.f), acc(s.d);
-    for (int64_t st = 0; st < s.length; ++st) {
+    std::vector<float> h(DN, 0.f), acc(D), dt(D), dtu(D);
+    const float* a_r = pa + r * DN;
+    for (int64_t st = 0; st < L; ++st) {
       if (st % kChunk == 0) std::copy(h.begin(), h.end(), ps + (r * chunks + st / kChunk) * DN);
-      Step(s, pu, pdt, pa, pb, pc, h.data(), py, acc.data(), r, TimeOf(st, s.length, reverse != 0));
+      const int64_t t = TimeOf(st, L, rev), off_d = (r * L + t) * D, off_n = (r * L + t) * N;
+      const float k = pk[r * L + t];
+      PrepareStep(D, pde + off_d, pu + off_d, k, sp, dt.data(), dtu.data());
+      Step(D, N, dt.data(), dtu.data(), a_r, pb + off_n, pc + off_n, h.data(), acc.data());
+      for (int64_t di = 0; di < D; ++di) py[off_d + di] = (acc[di] + pds[di] * pu[off_d + di]) * k;
     }
   });
   return ffi::Error::Success();
 }
 
-ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::Buffer<ffi::F32> A,
-                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::S32> live,
-                       ffi::Buffer<ffi::F32> dy, ffi::Buffer<ffi::F32> starts_in, int64_t reverse, ffi::ResultBuffer<ffi::F32> du, ffi::ResultBuffer<ffi::F32> ddt,
+ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> delta, ffi::Buffer<ffi::F32> A,
+                       ffi::Buffer<ffi::F32> B, ffi::Buffer<ffi::F32> C, ffi::Buffer<ffi::F32> dskip,
+                       ffi::Buffer<ffi::F32> keep, ffi::Buffer<ffi::S32> live, ffi::Buffer<ffi::F32> g,
+                       ffi::Buffer<ffi::F32> starts_in, int64_t reverse, int64_t softplus,
+                       ffi::ResultBuffer<ffi::F32> du, ffi::ResultBuffer<ffi::F32> ddelta,
                        ffi::ResultBuffer<ffi::F32> dA, ffi::ResultBuffer<ffi::F32> dB,
-                       ffi::ResultBuffer<ffi::F32> dC) {
+                       ffi::ResultBuffer<ffi::F32> dC, ffi::ResultBuffer<ffi::F32> dDskip) {
   Dims s;
-  if (auto e = CheckShapes(u, dt, A, B, C, &s); e.failure()) return e;
-  if (auto e = CheckLive(live, s); e.failure()) return e;
-  const int32_t* plive = live.typed_data();
-  if (dy.element_count() != u.element_count()) {
-    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: dy must have u's shape");
+  if (auto e = CheckShapes(u, delta, A, B, C, dskip, keep, live, &s); e.failure()) return e;
+  if (g.element_count() != u.element_count()) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: the output cotangent must have u's shape");
   }
-  const float *pu = u.typed_data(), *pdt = dt.typed_data(), *pa = A.typed_data();
-  const float *pb = B.typed_data(), *pc = C.typed_data(), *pdy = dy.typed_data();
-  float *gu = du->typed_data(), *gdt = ddt->typed_data(), *ga = dA->typed_data();
-  float *gb = dB->typed_data(), *gc = dC->typed_data();
+  const int32_t* plive = live.typed_data();
+  const float *pu = u.typed_data(), *pde = delta.typed_data(), *pa = A.typed_data();
+  const float *pb = B.typed_data(), *pc = C.typed_data(), *pds = dskip.typed_data(), *pk = keep.typed_data();
+  const float* pg = g.typed_data();
+  float *gu = du->typed_data(), *gde = ddelta->typed_data(), *ga = dA->typed_data();
+  float *gb = dB->typed_data(), *gc = dC->typed_data(), *gds = dDskip->typed_data();
   const int64_t L = s.length, D = s.d, N = s.n, DN = s.d * s.n;
-  const bool rev = reverse != 0;
+  const bool rev = reverse != 0, sp = softplus != 0;
   const int64_t chunks = (L + kChunk - 1) / kChunk;
   if (starts_in.element_count() != s.rows * chunks * DN) {
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "scan_cpu: starts has the wrong size");
@@ -238,46 +291,62 @@ ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::B
   ParallelRows(s.rows, 2 * L * DN, [&](int64_t r) {
     if (!plive[r]) {
       std::fill(gu + r * L * D, gu + (r + 1) * L * D, 0.f);
-      std::fill(gdt + r * L * D, gdt + (r + 1) * L * D, 0.f);
+      std::fill(gde + r * L * D, gde + (r + 1) * L * D, 0.f);
       std::fill(gb + r * L * N, gb + (r + 1) * L * N, 0.f);
       std::fill(gc + r * L * N, gc + (r + 1) * L * N, 0.f);
       std::fill(ga + r * DN, ga + (r + 1) * DN, 0.f);
+      std::fill(gds + r * D, gds + (r + 1) * D, 0.f);
       return;
     }
-    std::vector<float> buf(kChunk * DN), dec(kChunk * DN), h(DN, 0.f), carry(DN, 0.f);
-    std::vector<float> dA_acc(DN, 0.f), acc(D), sgb(D), sqa(D);
+    std::vector<float> buf(kChunk * DN), dec(kChunk * DN), dtc(kChunk * D), dtuc(kChunk * D);
+    std::vector<float> h(DN, 0.f), carry(DN, 0.f), dA_acc(DN, 0.f), dD_acc(D, 0.f);
+    std::vector<float> acc(D), sgb(D), sqa(D), dy(D);
     const float* starts = pst + r * chunks * DN;
     const float* a_r = pa + r * DN;
     for (int64_t c = chunks - 1; c >= 0; --c) {
       const int64_t s0 = c * kChunk, s1 = std::min(L, (c + 1) * kChunk);
       std::copy(starts + c * DN, starts + (c + 1) * DN, h.begin());
       for (int64_t st = s0; st < s1; ++st) {
-        Step(s, pu, pdt, pa, pb, pc, h.data(), nullptr, acc.data(), r, TimeOf(st, L, rev),
-             dec.data() + (st - s0) * DN);
+        const int64_t t = TimeOf(st, L, rev), off_d = (r * L + t) * D, off_n = (r * L + t) * N;
+        float* dt = dtc.data() + (st - s0) * D;
+        float* dtu = dtuc.data() + (st - s0) * D;
+        PrepareStep(D, pde + off_d, pu + off_d, pk[r * L + t], sp, dt, dtu);
+        Step(D, N, dt, dtu, a_r, pb + off_n, pc + off_n, h.data(), acc.data(), dec.data() + (st - s0) * DN);
         std::copy(h.begin(), h.end(), buf.begin() + (st - s0) * DN);
       }
       for (int64_t st = s1 - 1; st >= s0; --st) {
         const int64_t t = TimeOf(st, L, rev);
         const int64_t off_d = (r * L + t) * D, off_n = (r * L + t) * N;
+        const float k = pk[r * L + t];
         const float* h_t = buf.data() + (st - s0) * DN;
         const float* h_prev = st > s0 ? buf.data() + (st - s0 - 1) * DN : starts + c * DN;
         const float* dec_t = dec.data() + (st - s0) * DN;
+        const float* dt = dtc.data() + (st - s0) * D;
+        const float* dtu = dtuc.data() + (st - s0) * D;
         const float* b_t = pb + off_n;
         const float* c_t = pc + off_n;
-        std::fill(sgb.begin(), sgb.end(), 0.f);
-        std::fill(sqa.begin(), sqa.end(), 0.f);
-        for (int64_t ni = 0; ni < N; ++ni) {
-          AdjointState(D, b_t[ni], c_t[ni], pdt + off_d, pu + off_d, pdy + off_d, a_r + ni * D,
-                       dec_t + ni * D, h_t + ni * D, h_prev + ni * D, carry.data() + ni * D, dA_acc.data() + ni * D,
-                       sgb.data(), sqa.data(), gb + off_n + ni, gc + off_n + ni);
-        }
+        const float* u_t = pu + off_d;
         for (int64_t di = 0; di < D; ++di) {
-          gu[off_d + di] = pdt[off_d + di] * sgb[di];
-          gdt[off_d + di] = sqa[di] + pu[off_d + di] * sgb[di];
+          dy[di] = pg[off_d + di] * k;
+          dD_acc[di] += dy[di] * u_t[di];
+          sgb[di] = 0.f;
+          sqa[di] = 0.f;
+        }
+        for (int64_t ni = 0; ni < N; ++ni) {
+          AdjointState(D, b_t[ni], c_t[ni], dt, dtu, dy.data(), a_r + ni * D, dec_t + ni * D, h_t + ni * D,
+                       h_prev + ni * D, carry.data() + ni * D, dA_acc.data() + ni * D, sgb.data(), sqa.data(),
+                       gb + off_n + ni, gc + off_n + ni);
+        }
+        const float* de_t = pde + off_d;
+        for (int64_t di = 0; di < D; ++di) {
+          gu[off_d + di] = dt[di] * sgb[di] + pds[di] * dy[di];
+          const float ddt = (sqa[di] + u_t[di] * sgb[di]) * k;
+          gde[off_d + di] = sp ? ddt * Sigmoid(de_t[di]) : ddt;
         }
       }
     }
     std::copy(dA_acc.begin(), dA_acc.end(), ga + r * DN);
+    std::copy(dD_acc.begin(), dD_acc.end(), gds + r * D);
   });
   return ffi::Error::Success();
 }
@@ -286,29 +355,36 @@ ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> dt, ffi::B
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanFwd, ScanFwdImpl,
                               ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // u
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // delta
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // A
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // B
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // C
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // Dskip
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // keep
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // live
                                   .Attr<int64_t>("reverse")
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Attr<int64_t>("softplus")
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // y
+                                  .Ret<ffi::Buffer<ffi::F32>>()); // starts
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanBwd, ScanBwdImpl,
                               ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::S32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // u
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // delta
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // A
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // B
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // C
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // Dskip
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // keep
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // live
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // cotangent of y
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // starts
                                   .Attr<int64_t>("reverse")
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+                                  .Attr<int64_t>("softplus")
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // du
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // ddelta
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // dA
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // dB
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // dC
+                                  .Ret<ffi::Buffer<ffi::F32>>()); // dDskip per row
