@@ -311,3 +311,24 @@ def test_depthwise_conv1d_gradients_match_naive_loop(anti_causal, length):
   got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
   for a, b in zip(got, (dx, dk, db)):
     np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["native", "fused"])
+def test_prefix_masks_need_no_packing(params, method):
+  """With masks whose valid positions are a prefix of each row (LION's whole window groups), the
+  block with `mask_is_prefix` (no packing) gives the packed block's outputs and gradients."""
+  from mambakd_jax.ops import scan_cpu
+  if method == "native" and not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  lengths = np.array([7, 0, 4])
+  mask = jnp.asarray(np.arange(7)[None, :] < lengths[:, None])
+  x = jax.random.normal(jax.random.PRNGKey(5), (3, 7, D_MODEL))
+  res = {}
+  for prefix in (False, True):
+    block = MambaBlock(D_MODEL, d_state=D_STATE, scan_method=method, mask_is_prefix=prefix)
+    f = lambda p, x: jnp.sum(jnp.sin(block.apply(p, x, mask)))
+    res[prefix] = (block.apply(params, x, mask), jax.jit(jax.grad(f, argnums=(0, 1)))(params, x))
+  np.testing.assert_allclose(np.asarray(res[True][0]), np.asarray(res[False][0]), rtol=1e-6, atol=1e-6)
+  assert not np.asarray(res[True][0])[~np.asarray(mask)].any()
+  for a, b in zip(jax.tree_util.tree_leaves(res[True][1]), jax.tree_util.tree_leaves(res[False][1])):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)

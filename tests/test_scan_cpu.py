@@ -131,3 +131,36 @@ def test_native_op_options_and_softplus_tails(softplus, with_d, with_mask, with_
   for k, a, b in zip(names, res["native"][1], res["sequential"][1]):
     scale = float(np.max(np.abs(np.asarray(b)))) + 1e-6
     np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5, err_msg=k)
+
+
+@pytest.mark.parametrize("anti_causal", [False, True])
+@pytest.mark.parametrize("rows,length,channels", [(2, 1, 3), (3, 9, 5), (40, 150, 48)])
+def test_native_conv1d_silu_matches_naive_loop(anti_causal, rows, length, channels):
+  """silu(depthwise conv + bias) and its gradients (x, kernel, bias) against a naive numpy loop in
+  float64, incl. sequences shorter than the kernel; (40, 150, 48) splits the rows over threads."""
+  if not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  rng = np.random.default_rng(rows * length)
+  x = rng.standard_normal((rows, length, channels))
+  kernel = rng.standard_normal((4, channels))
+  bias = rng.standard_normal(channels)
+  w = rng.standard_normal((rows, length, channels))      # loss = sum(w * silu(conv(x)))
+  taps = [(t, k, t - 3 + k if not anti_causal else t + 3 - k) for t in range(length) for k in range(4)]
+  taps = [(t, k, s) for t, k, s in taps if 0 <= s < length]
+  pre = np.zeros_like(x) + bias
+  for t, k, s in taps:
+    pre[:, t] += kernel[k] * x[:, s]
+  sig = 1.0 / (1.0 + np.exp(-pre))
+  dpre = w * sig * (1.0 + pre * (1.0 - sig))
+  dx, dk = np.zeros_like(x), np.zeros_like(kernel)
+  for t, k, s in taps:
+    dx[:, s] += dpre[:, t] * kernel[k]
+    dk[k] += np.sum(dpre[:, t] * x[:, s], axis=0)
+  db = dpre.sum(axis=(0, 1))
+  args = [jnp.asarray(v, jnp.float32) for v in (x, kernel, bias)]
+  out = scan_cpu.conv1d_silu(*args, anti_causal)
+  np.testing.assert_allclose(np.asarray(out), pre * sig, rtol=1e-5, atol=1e-5)
+  f = lambda *a: jnp.sum(jnp.asarray(w, jnp.float32) * scan_cpu.conv1d_silu(*a, anti_causal))
+  got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
+  for name, a, b in zip(("x", "kernel", "bias"), got, (dx, dk, db)):
+    np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-4, err_msg=name)

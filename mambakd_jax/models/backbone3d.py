@@ -132,7 +132,7 @@ class LIONLayer(nn.Module):
     if len(layouts) != len(self.directions):
       raise ValueError(f"LIONLayer got {len(layouts)} layouts for directions {tuple(self.directions)}")
     mk = dict(d_model=self.dim, d_state=self.d_state, d_conv=self.d_conv, expand=self.expand,
-              drop_path=self.drop_path, scan_method=self.scan_method)
+              drop_path=self.drop_path, scan_method=self.scan_method, mask_is_prefix=True)
     if self.stack_directions and len(layouts) > 1:
       stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *layouts)
       passes = nn.scan(_DirectionPass, variable_axes={"params": 0},

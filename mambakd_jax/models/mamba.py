@@ -17,7 +17,8 @@ Padding. Tokens with mask False are inert: they never influence a valid token (n
 scan, not through either convolution) and the block outputs 0 at their positions. The valid
 tokens of each group are first packed to the front in their original order (an O(L) stable
 partition, no sort), so every convolution window sees the previous / next *valid* tokens, and a
-sequence gives the same result whether or not padding tokens are interleaved with it.
+sequence gives the same result whether or not padding tokens are interleaved with it. Callers whose
+masks are already prefixes (LION's window groups) set `mask_is_prefix` and skip the packing.
 
 Initialisation follows mamba-ssm: dt_proj.kernel ~ U(+-dt_rank^-0.5), dt_proj.bias = inverse
 softplus of dt ~ logUniform[dt_min, dt_max] floored at dt_init_floor, A_log = log(1..d_state) per
@@ -143,17 +144,25 @@ def depthwise_conv1d(x: Array, kernel: Array, bias: Array, anti_causal: bool = F
 
 
 class DepthwiseConv1D(nn.Module):
-  """Depthwise Conv1d with bias; params kernel (K, C), bias (C,)."""
+  """Depthwise Conv1d with bias; params kernel (K, C), bias (C,). silu: return silu(conv), with
+  `native` (float32) as one native CPU kernel forward and backward (`ops/scan_cpu.conv1d_silu`)."""
   features: int
   kernel_size: int
   anti_causal: bool = False
+  silu: bool = False
+  native: bool = False
 
   @nn.compact
   def __call__(self, x: Array) -> Array:
     bound = 1.0 / math.sqrt(self.kernel_size)  # fan_in = (C / groups) * K = K
     kernel = self.param("kernel", _uniform(bound), (self.kernel_size, self.features))
     bias = self.param("bias", _uniform(bound), (self.features,))
-    return depthwise_conv1d(x, kernel.astype(x.dtype), bias.astype(x.dtype), self.anti_causal)
+    kernel, bias = kernel.astype(x.dtype), bias.astype(x.dtype)
+    if self.silu and self.native and x.dtype == jnp.float32:
+      from mambakd_jax.ops import scan_cpu
+      return scan_cpu.conv1d_silu(x, kernel, bias, self.anti_causal)
+    out = depthwise_conv1d(x, kernel, bias, self.anti_causal)
+    return jax.nn.silu(out) if self.silu else out
 
 
 class DropPath(nn.Module):
@@ -184,13 +193,16 @@ class MambaBlock(nn.Module):
   dt_init_floor: float = 1e-4
   lion_dt_proj_b_init: bool = False
   norm_epsilon: float = 1e-5
+  # True: the caller guarantees each row's valid positions are a prefix (LION's window groups are
+  # whole: every slot of a used group is computed), so the valid-first packing is skipped.
+  mask_is_prefix: bool = False
 
   def _direction(self, x_in: Array, suffix: str, backward: bool):
     """One direction's scan inputs: u, delta (before softplus, bias included), B, C, A, D."""
     d_inner = self.expand * self.d_model
     dt_rank = dt_rank_of(self.d_model)
-    u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, name=f"conv1d{suffix}")(x_in)
-    u = jax.nn.silu(u)
+    u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, silu=True,
+                        native=resolve_method(self.scan_method) == "native", name=f"conv1d{suffix}")(x_in)
     x_dbl = nn.Dense(dt_rank + 2 * self.d_state, use_bias=False, kernel_init=torch_linear_init(),
                      name=f"x_proj{suffix}")(u)
     dt_low = x_dbl[..., :dt_rank]
@@ -251,7 +263,10 @@ class MambaBlock(nn.Module):
       if mask.dtype != jnp.bool_:
         raise ValueError(f"MambaBlock: mask must be bool, got {mask.dtype}")
     d_inner = self.expand * self.d_model
-    if mask is not None:
+    if mask is not None and self.mask_is_prefix:
+      dest, pmask = None, mask
+      xp = jnp.where(mask[..., None], x, jnp.zeros((), x.dtype))
+    elif mask is not None:
       dest, pmask = pack_valid_first(mask)
       xp = jnp.where(pmask[..., None], _pack(x, dest), jnp.zeros((), x.dtype))  # even NaN is inert
     else:
@@ -269,5 +284,4 @@ class MambaBlock(nn.Module):
     out = xp + out
     if pmask is not None:
       out = jnp.where(pmask[..., None], out, jnp.zeros((), out.dtype))
-      out = _unpack(out, dest)
-    return out
+    return out if dest is None else _unpack(out, dest)

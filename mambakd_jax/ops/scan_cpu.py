@@ -1,13 +1,16 @@
-"""The selective-scan recurrence as a native XLA:CPU kernel (XLA FFI), built on first use.
+"""The Mamba block's two sequence kernels, the selective scan and its depthwise conv + SiLU, as
+native XLA:CPU kernels (XLA FFI), built on first use.
 
-`csrc/scan_cpu.cc` holds two FFI handlers: the forward op (dt = softplus(delta) * mask, the
+`csrc/scan_cpu.cc` holds four FFI handlers. The scan's forward op (dt = softplus(delta) * mask, the
 recurrence, the D skip and the mask on the output; it also returns the state entering every
 chunk of 64 steps) and its adjoint (the same math as `scan._fused_bwd` and the VJPs of the dt
 preparation and the epilogue, each chunk's dt, states and decays recomputed from its saved state).
 They keep one (d_inner, d_state) state per row in cache for the whole sequence and split rows
 over threads, so a step costs a few vector instructions instead of a dozen XLA kernels, and no
-dt array is written. `selective_scan(..., method="native")` uses
-them for float32, and so does "auto" on CPU whenever the library builds (else "auto" is "fused").
+dt array is written. `selective_scan(..., method="native")` uses them for float32, and so does
+"auto" on CPU whenever the library builds (else "auto" is "fused"). The other two run the
+block's depthwise conv over L with its SiLU (`conv1d_silu`), forward and backward, one pass over
+the sequence each; `models.mamba.MambaBlock` uses them wherever its scan method is "native".
 
 The library is compiled once per source / compiler / CPU with the system C++ compiler
 (`$CXX`, else `c++`; jaxlib ships the FFI headers) into ~/.cache/mambakd_jax/native (or
@@ -32,13 +35,14 @@ import numpy as np
 
 from mambakd_jax.bench import host
 
-__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "library_path"]
+__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "conv1d_silu", "library_path"]
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "scan_cpu.cc")
 _FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=256", "-fno-math-errno", "-fno-trapping-math",
           "-std=c++17", "-shared",
           "-fPIC", "-pthread")
-_TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd"}
+_TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd",
+            "mambakd_conv_fwd": "MambakdConvFwd", "mambakd_conv_bwd": "MambakdConvBwd"}
 DIR_ENV = "MAMBAKD_NATIVE_DIR"
 DISABLE_ENV = "MAMBAKD_NO_NATIVE"   # "1": never build or use the native kernel
 
@@ -131,3 +135,31 @@ def core_bwd(u, delta, A, B, C, dskip, keep, live, g, starts, reverse: bool, sof
   return jax.ffi.ffi_call("mambakd_scan_bwd", outs, vmap_method="sequential")(
       u, delta, A, B, C, dskip, keep, jnp.asarray(live, jnp.int32), g, starts,
       reverse=np.int64(bool(reverse)), softplus=np.int64(bool(softplus)))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def conv1d_silu(x, kernel, bias, anti_causal: bool = False):
+  """silu(depthwise conv over L (+ bias)) of the Mamba block, forward and backward each one native
+  kernel: x (R, L, C), kernel (K, C), bias (C,), float32; the same math as
+  `models.mamba.depthwise_conv1d` followed by `jax.nn.silu` (causal, or anti-causal for the
+  backward direction)."""
+  _require()
+  return jax.ffi.ffi_call("mambakd_conv_fwd", jax.ShapeDtypeStruct(x.shape, jnp.float32),
+                          vmap_method="sequential")(x, kernel, bias, anti_causal=np.int64(bool(anti_causal)))
+
+
+def _conv1d_silu_fwd(x, kernel, bias, anti_causal):
+  return conv1d_silu(x, kernel, bias, anti_causal), (x, kernel, bias)
+
+
+def _conv1d_silu_bwd(anti_causal, res, g):
+  x, kernel, bias = res
+  r, _, c = x.shape
+  outs = (jax.ShapeDtypeStruct(x.shape, jnp.float32), jax.ShapeDtypeStruct((r,) + kernel.shape, jnp.float32),
+          jax.ShapeDtypeStruct((r, c), jnp.float32))
+  dx, dk, db = jax.ffi.ffi_call("mambakd_conv_bwd", outs, vmap_method="sequential")(
+      x, kernel, bias, g, anti_causal=np.int64(bool(anti_causal)))
+  return dx, jnp.sum(dk, axis=0), jnp.sum(db, axis=0)
+
+
+conv1d_silu.defvjp(_conv1d_silu_fwd, _conv1d_silu_bwd)

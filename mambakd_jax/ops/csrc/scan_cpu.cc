@@ -114,11 +114,12 @@ class ScopedFlushDenormal {
 #endif
 };
 
+// Runs fn(r) for every row, the rows split over threads when each thread gets >= min_work units of
+// work (default ~2M state updates).
 template <typename F>
-void ParallelRows(int64_t rows, int64_t work_per_row, F&& fn) {
+void ParallelRows(int64_t rows, int64_t work_per_row, F&& fn, int64_t min_work = int64_t{1} << 21) {
   int64_t hw = std::max<int64_t>(1, std::thread::hardware_concurrency());
-  // Threads only pay off when there is enough work (~>= 2M state updates each).
-  int64_t threads = std::min<int64_t>({hw, rows, std::max<int64_t>(1, rows * work_per_row / (1 << 21))});
+  int64_t threads = std::min<int64_t>({hw, rows, std::max<int64_t>(1, rows * work_per_row / min_work)});
   if (threads <= 1) {
     ScopedFlushDenormal ftz;
     for (int64_t r = 0; r < rows; ++r) fn(r);
@@ -351,6 +352,112 @@ ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> delta, ffi
   return ffi::Error::Success();
 }
 
+// ---------------------------------------------------------------------------------------------
+// The Mamba block's depthwise conv over L with its SiLU: x (R, L, C), kernel (K, C), bias (C,);
+// causal: pre_t = bias + sum_k kernel[k] x_{t-(K-1)+k}; anti-causal: pre_t = bias + sum_k kernel[k]
+// x_{t+(K-1)-k} (zero outside 0..L-1); out = silu(pre). The backward recomputes pre and returns dx
+// and per-row partial kernel / bias gradients (R, K, C), (R, C).
+
+ffi::Error CheckConv(ffi::Buffer<ffi::F32>& x, ffi::Buffer<ffi::F32>& kernel, ffi::Buffer<ffi::F32>& bias,
+                     int64_t* rows, int64_t* length, int64_t* ch, int64_t* ks) {
+  auto dx = x.dimensions(), dk = kernel.dimensions();
+  if (dx.size() != 3 || dk.size() != 2 || dk[1] != dx[2] || bias.element_count() != dx[2]) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "conv1d: x (R, L, C), kernel (K, C), bias (C,)");
+  }
+  *rows = dx[0];
+  *length = dx[1];
+  *ch = dx[2];
+  *ks = dk[0];
+  return ffi::Error::Success();
+}
+
+// pre-activation of row r at time t into out[0..C).
+inline void ConvPre(const float* __restrict xr, const float* __restrict kern, const float* __restrict bias,
+                    int64_t L, int64_t C, int64_t K, int64_t t, bool anti, float* __restrict out) {
+  for (int64_t c = 0; c < C; ++c) out[c] = bias[c];
+  for (int64_t k = 0; k < K; ++k) {
+    const int64_t src = anti ? t + (K - 1) - k : t - (K - 1) + k;
+    if (src < 0 || src >= L) continue;
+    const float* __restrict xs = xr + src * C;
+    const float* __restrict kk = kern + k * C;
+    for (int64_t c = 0; c < C; ++c) out[c] += kk[c] * xs[c];
+  }
+}
+
+inline float SigmoidF(float v) { return 1.0f / (1.0f + FastExp(-v)); }
+
+ffi::Error ConvFwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kernel, ffi::Buffer<ffi::F32> bias,
+                       int64_t anti_causal, ffi::ResultBuffer<ffi::F32> out) {
+  int64_t R, L, C, K;
+  if (auto e = CheckConv(x, kernel, bias, &R, &L, &C, &K); e.failure()) return e;
+  const float *px = x.typed_data(), *pk = kernel.typed_data(), *pb = bias.typed_data();
+  float* po = out->typed_data();
+  const bool anti = anti_causal != 0;
+  ParallelRows(R, L * C, [&](int64_t r) {
+    const float* xr = px + r * L * C;
+    float* orow = po + r * L * C;
+    for (int64_t t = 0; t < L; ++t) {
+      float* o = orow + t * C;
+      ConvPre(xr, pk, pb, L, C, K, t, anti, o);
+      for (int64_t c = 0; c < C; ++c) o[c] = o[c] * SigmoidF(o[c]);
+    }
+  }, int64_t{1} << 18);
+  return ffi::Error::Success();
+}
+
+ffi::Error ConvBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kernel, ffi::Buffer<ffi::F32> bias,
+                       ffi::Buffer<ffi::F32> g, int64_t anti_causal, ffi::ResultBuffer<ffi::F32> dx,
+                       ffi::ResultBuffer<ffi::F32> dkernel, ffi::ResultBuffer<ffi::F32> dbias) {
+  int64_t R, L, C, K;
+  if (auto e = CheckConv(x, kernel, bias, &R, &L, &C, &K); e.failure()) return e;
+  if (g.element_count() != x.element_count()) {
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "conv1d: the output cotangent must have x's shape");
+  }
+  const float *px = x.typed_data(), *pk = kernel.typed_data(), *pb = bias.typed_data(), *pg = g.typed_data();
+  float *gx = dx->typed_data(), *gk = dkernel->typed_data(), *gb = dbias->typed_data();
+  const bool anti = anti_causal != 0;
+  ParallelRows(R, 2 * L * C, [&](int64_t r) {
+    const float* xr = px + r * L * C;
+    const float* grow = pg + r * L * C;
+    std::vector<float> dpre(L * C);
+    float* dk = gk + r * K * C;
+    float* db = gb + r * C;
+    std::fill(dk, dk + K * C, 0.f);
+    std::fill(db, db + C, 0.f);
+    for (int64_t t = 0; t < L; ++t) {
+      float* dp = dpre.data() + t * C;
+      ConvPre(xr, pk, pb, L, C, K, t, anti, dp);
+      const float* gt = grow + t * C;
+      for (int64_t c = 0; c < C; ++c) {
+        const float v = dp[c], sg = SigmoidF(v);
+        dp[c] = gt[c] * sg * (1.0f + v * (1.0f - sg));
+        db[c] += dp[c];
+      }
+      for (int64_t k = 0; k < K; ++k) {
+        const int64_t src = anti ? t + (K - 1) - k : t - (K - 1) + k;
+        if (src < 0 || src >= L) continue;
+        const float* xs = xr + src * C;
+        float* dkk = dk + k * C;
+        for (int64_t c = 0; c < C; ++c) dkk[c] += dp[c] * xs[c];
+      }
+    }
+    // dx_s = sum_k kernel[k] dpre_{t(s, k)}, t the output position that read x_s through tap k.
+    float* gxr = gx + r * L * C;
+    for (int64_t sidx = 0; sidx < L; ++sidx) {
+      float* o = gxr + sidx * C;
+      for (int64_t c = 0; c < C; ++c) o[c] = 0.f;
+      for (int64_t k = 0; k < K; ++k) {
+        const int64_t t = anti ? sidx - (K - 1) + k : sidx + (K - 1) - k;
+        if (t < 0 || t >= L) continue;
+        const float* dp = dpre.data() + t * C;
+        const float* kk = pk + k * C;
+        for (int64_t c = 0; c < C; ++c) o[c] += kk[c] * dp[c];
+      }
+    }
+  }, int64_t{1} << 18);
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanFwd, ScanFwdImpl,
@@ -388,3 +495,22 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanBwd, ScanBwdImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()   // dB
                                   .Ret<ffi::Buffer<ffi::F32>>()   // dC
                                   .Ret<ffi::Buffer<ffi::F32>>()); // dDskip per row
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdConvFwd, ConvFwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // kernel
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // bias
+                                  .Attr<int64_t>("anti_causal")
+                                  .Ret<ffi::Buffer<ffi::F32>>()); // silu(conv)
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdConvBwd, ConvBwdImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // kernel
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // bias
+                                  .Arg<ffi::Buffer<ffi::F32>>()   // cotangent of the output
+                                  .Attr<int64_t>("anti_causal")
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // dx
+                                  .Ret<ffi::Buffer<ffi::F32>>()   // dkernel per row
+                                  .Ret<ffi::Buffer<ffi::F32>>()); // dbias per row
