@@ -58,7 +58,7 @@ inline float FastExp(float x) {
 
 // exp in double precision for x <= 0 (used on the D values of a step, not the D N state updates):
 // x = k ln2 + r, |r| <= ln2 / 2, Taylor to r^12 (error < 1e-15), 2^k from the exponent bits.
-// Below -700 it returns ~1e-304.
+// Below -700 it returns ~1e-304. Vectorises (AVX2: 4 lanes).
 inline double ExpNonPositive(double x) {
   x = std::max(-700.0, std::min(0.0, x));
   const double k = std::floor(x * 1.4426950408889634 + 0.5);
@@ -76,7 +76,11 @@ inline double ExpNonPositive(double x) {
   p = p * r + 0.5;
   p = p * r + 1.0;
   p = p * r + 1.0;
-  const int64_t bits = (static_cast<int64_t>(k) + 1023) << 52;
+  // 2^k without a float -> int64 conversion (none in AVX2, it would keep the loop scalar): k + 1023 is
+  // an integer in [0, 1023]; added to 2^52 it fills the low mantissa bits, and a shift by 52 moves it
+  // into the exponent field.
+  const double biased = k + (1023.0 + 4503599627370496.0);
+  const uint64_t bits = __builtin_bit_cast(uint64_t, biased) << 52;
   return p * __builtin_bit_cast(double, bits);
 }
 
@@ -338,11 +342,18 @@ ffi::Error ScanBwdImpl(ffi::Buffer<ffi::F32> u, ffi::Buffer<ffi::F32> delta, ffi
                        h_prev + ni * D, carry.data() + ni * D, dA_acc.data() + ni * D, sgb.data(), sqa.data(),
                        gb + off_n + ni, gc + off_n + ni);
         }
-        const float* de_t = pde + off_d;
+        const float* __restrict de_t = pde + off_d;
+        float* __restrict gu_t = gu + off_d;
+        float* __restrict gde_t = gde + off_d;
+        float* __restrict ddt = sqa.data();
         for (int64_t di = 0; di < D; ++di) {
-          gu[off_d + di] = dt[di] * sgb[di] + pds[di] * dy[di];
-          const float ddt = (sqa[di] + u_t[di] * sgb[di]) * k;
-          gde[off_d + di] = sp ? ddt * Sigmoid(de_t[di]) : ddt;
+          gu_t[di] = dt[di] * sgb[di] + pds[di] * dy[di];
+          ddt[di] = (ddt[di] + u_t[di] * sgb[di]) * k;
+        }
+        if (sp) {
+          for (int64_t di = 0; di < D; ++di) gde_t[di] = ddt[di] * Sigmoid(de_t[di]);
+        } else {
+          for (int64_t di = 0; di < D; ++di) gde_t[di] = ddt[di];
         }
       }
     }
