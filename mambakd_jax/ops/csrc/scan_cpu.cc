@@ -20,6 +20,7 @@
 //   ddelta_t = ddt_t keep_t sigmoid(delta_t)   (ddt_t keep_t without softplus)
 //   dB_t = sum_d G_t dt_t u_t,   dC_t = sum_d dy_t h_t,   dA = sum_t q dt_t,   dDskip = sum_t dy_t u_t
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <thread>
@@ -129,14 +130,17 @@ void ParallelRows(int64_t rows, int64_t work_per_row, F&& fn, int64_t min_work =
     for (int64_t r = 0; r < rows; ++r) fn(r);
     return;
   }
+  // Rows are handed out one at a time, so a thread that shares its core with another XLA op does
+  // fewer of them instead of holding the whole kernel back.
+  std::atomic<int64_t> next{0};
+  auto work = [&] {
+    ScopedFlushDenormal ftz;
+    for (int64_t r = next.fetch_add(1); r < rows; r = next.fetch_add(1)) fn(r);
+  };
   std::vector<std::thread> pool;
-  pool.reserve(threads);
-  for (int64_t k = 0; k < threads; ++k) {
-    pool.emplace_back([&, k] {
-      ScopedFlushDenormal ftz;
-      for (int64_t r = k; r < rows; r += threads) fn(r);
-    });
-  }
+  pool.reserve(threads - 1);
+  for (int64_t k = 1; k < threads; ++k) pool.emplace_back(work);
+  work();  // the calling thread takes rows too
   for (auto& t : pool) t.join();
 }
 
