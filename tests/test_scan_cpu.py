@@ -164,3 +164,26 @@ def test_native_conv1d_silu_matches_naive_loop(anti_causal, rows, length, channe
   got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(*args)
   for name, a, b in zip(("x", "kernel", "bias"), got, (dx, dk, db)):
     np.testing.assert_allclose(np.asarray(a), b, rtol=1e-4, atol=1e-4, err_msg=name)
+
+
+@pytest.mark.parametrize("n", [2, 7, 255, 257, 20000])
+def test_native_argsort_matches_numpy_stable(n):
+  """Radix argsort vs numpy's stable argsort: ties (few distinct keys), negative keys, the int32
+  extremes (the padding sentinel), all-equal keys (every digit pass skipped); and the portable
+  lax.sort path of `sparse.stable_argsort` gives the same permutation."""
+  if not scan_cpu.available():
+    pytest.skip(scan_cpu.unavailable_reason())
+  from mambakd_jax.ops.sparse import stable_argsort
+  rng = np.random.default_rng(n)
+  cases = [rng.integers(0, 3, n), rng.integers(-2 ** 31, 2 ** 31 - 1, n), np.full(n, 5),
+           np.where(rng.random(n) < 0.3, np.iinfo(np.int32).max, rng.integers(-2 ** 20, 2 ** 20, n))]
+  cases[1][:2] = [np.iinfo(np.int32).min, np.iinfo(np.int32).max]
+  for keys in cases:
+    keys = keys.astype(np.int32)
+    ref = np.argsort(keys, kind="stable")
+    np.testing.assert_array_equal(np.asarray(scan_cpu.argsort_s32(keys)), ref)
+    np.testing.assert_array_equal(np.asarray(jax.jit(stable_argsort)(keys)), ref)
+    portable = jax.lax.sort((jnp.asarray(keys), jnp.arange(n, dtype=jnp.int32)), num_keys=1, is_stable=True)[1]
+    np.testing.assert_array_equal(np.asarray(portable), ref)
+  rows = rng.integers(0, 4, (3, n)).astype(np.int32)   # leading axes: one sort per row
+  np.testing.assert_array_equal(np.asarray(scan_cpu.argsort_s32(rows)), np.argsort(rows, axis=-1, kind="stable"))

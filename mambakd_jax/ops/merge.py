@@ -12,7 +12,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mambakd_jax.ops.sparse import _check_coords, _check_shape, key_space, linear_key, subm_conv3d, unique_coords
+from mambakd_jax.ops.sparse import (_check_coords, _check_shape, key_space, linear_key, stable_argsort,
+                                    subm_conv3d, unique_coords)
 from mambakd_jax.ops.voxels import SparseVoxels
 
 
@@ -134,8 +135,8 @@ def diffuse_voxels(coords: jax.Array, mask: jax.Array, scores: jax.Array, spatia
   # Deduplicate: among equal valid coordinates keep the first row (real voxels come first).
   space = key_space(spatial_shape, batch_size)
   key = jnp.where(all_mask, linear_key(all_coords, spatial_shape), space)
-  rows = jnp.arange(n + 4 * k, dtype=jnp.int32)
-  skey, srow = jax.lax.sort((key, rows), num_keys=2)
+  srow = stable_argsort(key)   # sorted by (key, row)
+  skey = key[srow]
   first = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]])
   keep = jnp.zeros((n + 4 * k,), bool).at[srow].set(first)
   all_mask = all_mask & keep

@@ -1,7 +1,7 @@
-"""The Mamba block's two sequence kernels, the selective scan and its depthwise conv + SiLU, as
-native XLA:CPU kernels (XLA FFI), built on first use.
+"""The Mamba block's two sequence kernels, the selective scan and its depthwise conv + SiLU, and a
+stable int32 argsort, as native XLA:CPU kernels (XLA FFI), built on first use.
 
-`csrc/scan_cpu.cc` holds four FFI handlers. The scan's forward op (dt = softplus(delta) * mask, the
+`csrc/scan_cpu.cc` holds five FFI handlers. The scan's forward op (dt = softplus(delta) * mask, the
 recurrence, the D skip and the mask on the output; it also returns the state entering every
 chunk of 64 steps) and its adjoint (the same math as `scan._fused_bwd` and the VJPs of the dt
 preparation and the epilogue, each chunk's dt, states and decays recomputed from its saved state).
@@ -10,7 +10,9 @@ over threads, so a step costs a few vector instructions instead of a dozen XLA k
 dt array is written. `selective_scan(..., method="native")` uses them for float32, and so does
 "auto" on CPU whenever the library builds (else "auto" is "fused"). The other two run the
 block's depthwise conv over L with its SiLU (`conv1d_silu`), forward and backward, one pass over
-the sequence each; `models.mamba.MambaBlock` uses them wherever its scan method is "native".
+the sequence each; `models.mamba.MambaBlock` uses them wherever its scan method is "native". The
+fifth (`argsort_s32`) is a radix sort, O(n) where XLA:CPU's sort compares (a window sort of 18k
+voxels: ~4 ms with `lax.sort` here); `ops.sparse.stable_argsort` uses it on CPU.
 
 The library is compiled once per source / compiler / CPU with the system C++ compiler
 (`$CXX`, else `c++`; jaxlib ships the FFI headers) into ~/.cache/mambakd_jax/native (or
@@ -35,14 +37,15 @@ import numpy as np
 
 from mambakd_jax.bench import host
 
-__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "conv1d_silu", "library_path"]
+__all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "conv1d_silu", "argsort_s32", "library_path"]
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "scan_cpu.cc")
 _FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=256", "-fno-math-errno", "-fno-trapping-math",
           "-std=c++17", "-shared",
           "-fPIC", "-pthread")
 _TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd",
-            "mambakd_conv_fwd": "MambakdConvFwd", "mambakd_conv_bwd": "MambakdConvBwd"}
+            "mambakd_conv_fwd": "MambakdConvFwd", "mambakd_conv_bwd": "MambakdConvBwd",
+            "mambakd_argsort_s32": "MambakdArgsortS32"}
 DIR_ENV = "MAMBAKD_NATIVE_DIR"
 DISABLE_ENV = "MAMBAKD_NO_NATIVE"   # "1": never build or use the native kernel
 
@@ -163,3 +166,12 @@ def _conv1d_silu_bwd(anti_causal, res, g):
 
 
 conv1d_silu.defvjp(_conv1d_silu_fwd, _conv1d_silu_bwd)
+
+
+def argsort_s32(keys):
+  """Stable argsort (int32) of int32 `keys` along the last axis, ties in index order: the same
+  permutation as `jnp.argsort(keys, axis=-1, stable=True)`, one native radix sort per row."""
+  _require()
+  keys = jnp.asarray(keys, jnp.int32)
+  return jax.ffi.ffi_call("mambakd_argsort_s32", jax.ShapeDtypeStruct(keys.shape, jnp.int32),
+                          vmap_method="broadcast_all")(keys)

@@ -30,6 +30,22 @@ def _check_coords(coords: jax.Array, mask: jax.Array) -> None:
     raise ValueError(f"mask must be (N,) = {coords.shape[:1]}, got shape {mask.shape}")
 
 
+def stable_argsort(key: jax.Array) -> jax.Array:
+  """Stable argsort (N,) int32 of int32 keys (N,), ties in row order, as
+  `jnp.argsort(key, stable=True)`. Lowered for CPU to the native radix sort
+  (`ops.scan_cpu.argsort_s32`) where the native kernels build, for other platforms (or with
+  MAMBAKD_NO_NATIVE=1) to `lax.sort`."""
+  key = jnp.asarray(key)
+  if key.ndim != 1 or key.dtype != jnp.int32:
+    raise ValueError(f"stable_argsort needs (N,) int32 keys, got {key.shape} {key.dtype}")
+  iota = jnp.arange(key.shape[0], dtype=jnp.int32)
+  portable = lambda k: jax.lax.sort((k, iota), num_keys=1, is_stable=True)[1]
+  from mambakd_jax.ops import scan_cpu
+  if key.shape[0] < 2 or not scan_cpu.available():
+    return portable(key)
+  return jax.lax.platform_dependent(key, cpu=scan_cpu.argsort_s32, default=portable)
+
+
 def linear_key(coords: jax.Array, spatial_shape: Sequence[int]) -> jax.Array:
   """Row-major key `((b * Z + z) * Y + y) * X + x`, int32.
 
@@ -82,7 +98,7 @@ def unique_coords(coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[in
   space = key_space(spatial_shape, batch_size)
   n = coords.shape[0]
   key = jnp.where(mask, linear_key(coords, spatial_shape), space)
-  order = jnp.argsort(key, stable=True)
+  order = stable_argsort(key)
   skey = key[order]
   is_new = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & (skey < space)
   uid = jnp.cumsum(is_new.astype(jnp.int32)) - 1  # unique id per sorted row
@@ -128,7 +144,7 @@ def neighbor_table(coords: jax.Array, mask: jax.Array, spatial_shape: Sequence[i
   if n == 0:
     raise ValueError("neighbor_table needs at least one row (padded arrays have N >= 1)")
   key = jnp.where(mask, linear_key(c, spatial_shape), space)
-  order = jnp.argsort(key).astype(jnp.int32)
+  order = stable_argsort(key)
   skey = key[order]
   offs = kernel_offsets(kernel_size)
   r = kernel_size // 2

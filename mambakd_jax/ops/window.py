@@ -20,7 +20,7 @@ from typing import Callable, NamedTuple, Optional, Sequence, Tuple
 import jax
 import jax.numpy as jnp
 
-from mambakd_jax.ops.sparse import _check_coords, _check_shape
+from mambakd_jax.ops.sparse import _check_coords, _check_shape, stable_argsort
 
 _INT32_MAX = 2 ** 31 - 1
 
@@ -77,8 +77,7 @@ def window_sort_order(coords: jax.Array, mask: jax.Array, spatial_shape: Sequenc
   nwin, vol = math.prod(counts), math.prod(wshape)
   if batch_size is not None and int(batch_size) * nwin * vol < _INT32_MAX:
     key = jnp.where(mask, (b * nwin + win) * vol + loc, _INT32_MAX)
-    _, perm = jax.lax.sort((key, iota), num_keys=1, is_stable=True)
-    return perm
+    return stable_argsort(key)
   invalid = (~mask).astype(jnp.int32)
   b = jnp.where(mask, b, 0)
   win = jnp.where(mask, win, 0)

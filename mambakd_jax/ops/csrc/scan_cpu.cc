@@ -1,4 +1,5 @@
-// Selective-scan op for XLA:CPU, as two XLA FFI handlers (forward and backward).
+// Native XLA:CPU kernels as XLA FFI handlers: the selective scan (forward and backward, described
+// below), the Mamba block's depthwise conv + SiLU (forward and backward) and a stable int32 argsort.
 //
 // Per row r, position t, channel d, state n (softplus != 0 applies the softplus to delta):
 //   dt_t[d] = softplus(delta_t[d]) keep_t      (or delta_t[d] keep_t)
@@ -473,6 +474,51 @@ ffi::Error ConvBwdImpl(ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> kernel, ff
   return ffi::Error::Success();
 }
 
+// Stable argsort of int32 keys along the last axis (perm[i] = the row of the i-th smallest key,
+// ties in row order): LSD radix sort over the keys with the sign bit flipped (so unsigned order is
+// signed order), 8-bit digits, one counting pass for all four histograms, and the passes whose
+// digit is the same for every key skipped. O(n) per row instead of a comparison sort's O(n log n).
+ffi::Error ArgsortImpl(ffi::Buffer<ffi::S32> keys, ffi::ResultBuffer<ffi::S32> perm) {
+  const auto dims = keys.dimensions();
+  const int64_t n = dims.size() == 0 ? 1 : dims.back();
+  if (n == 0) return ffi::Error::Success();
+  if (n >= (int64_t{1} << 31)) return ffi::Error(ffi::ErrorCode::kInvalidArgument, "argsort: too many keys");
+  const int64_t rows = static_cast<int64_t>(keys.element_count()) / n;
+  const int32_t* kin = keys.typed_data();
+  int32_t* pout = perm->typed_data();
+  ParallelRows(rows, n, [&](int64_t r) {
+    std::vector<uint32_t> k0(n), k1(n);
+    std::vector<int32_t> i0(n), i1(n);
+    std::vector<int64_t> hist(4 * 256, 0);
+    const int32_t* kr = kin + r * n;
+    for (int64_t i = 0; i < n; ++i) {
+      const uint32_t k = static_cast<uint32_t>(kr[i]) ^ 0x80000000u;
+      k0[i] = k;
+      i0[i] = static_cast<int32_t>(i);
+      for (int p = 0; p < 4; ++p) ++hist[p * 256 + ((k >> (8 * p)) & 255u)];
+    }
+    for (int p = 0; p < 4; ++p) {
+      int64_t* h = hist.data() + p * 256;
+      if (*std::max_element(h, h + 256) == n) continue;  // every key has this digit: order unchanged
+      int64_t sum = 0;
+      for (int b = 0; b < 256; ++b) {
+        const int64_t c = h[b];
+        h[b] = sum;
+        sum += c;
+      }
+      for (int64_t i = 0; i < n; ++i) {
+        const int64_t dst = h[(k0[i] >> (8 * p)) & 255u]++;
+        k1[dst] = k0[i];
+        i1[dst] = i0[i];
+      }
+      k0.swap(k1);
+      i0.swap(i1);
+    }
+    std::copy(i0.begin(), i0.end(), pout + r * n);
+  }, int64_t{1} << 20);
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanFwd, ScanFwdImpl,
@@ -529,3 +575,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdConvBwd, ConvBwdImpl,
                                   .Ret<ffi::Buffer<ffi::F32>>()   // dx
                                   .Ret<ffi::Buffer<ffi::F32>>()   // dkernel per row
                                   .Ret<ffi::Buffer<ffi::F32>>()); // dbias per row
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdArgsortS32, ArgsortImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::S32>>()   // keys
+                                  .Ret<ffi::Buffer<ffi::S32>>()); // stable argsort along the last axis
