@@ -20,6 +20,8 @@ compiled (lazily, as in training) and the step time is the mean over the batches
               as `python -m mambakd_jax.main` runs).
   default_malloc: the configs as they are in a process with glibc's default malloc (before
               hostmem: freed step buffers go back to the kernel and fault in again).
+  stacked:    the configs as they are with backbone3d.stack_directions = True (each Mamba layer's x / y
+              passes as one nn.scan over stacked parameters: fewer kernels to compile).
 
 Each row also gives the step's kernel (system) CPU time and minor page faults per run.
 
@@ -48,7 +50,7 @@ sys.path.insert(0, ROOT)
 from mambakd_jax.bench import host  # noqa: E402
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "fused_scan", "current", "default_malloc")
+VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked")
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -58,6 +60,8 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.model.backbone3d.scan_method = "fused"
   elif variant == "fused_scan":
     cfg.model.backbone3d.scan_method = "fused"
+  elif variant == "stacked":
+    cfg.model.backbone3d.stack_directions = True
   elif variant not in ("current", "default_malloc"):
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
@@ -359,7 +363,7 @@ def main() -> None:
           print(f"    {kms:8.1f} ms x{kn:<6d} {k[:34]:34s} | {wms:8.1f} ms x{wn:<6d} {w[:40]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "fused_scan", "default_malloc"):
+    for base in ("baseline", "fused_scan", "default_malloc", "stacked"):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "

@@ -12,7 +12,8 @@ per kernel - recursively on a fixed-size XLA worker-thread stack (LLVM ORC
 train step (4,790 kernels) overflows it, so every resumed run crashed. `ulimit -s` and a big-stack
 Python thread do not help (the stack belongs to XLA's pool). `guard_oversized_entries` therefore
 makes the cache neither write nor load a CPU entry with more than `MAX_OBJECTS` object files
-(measured here: 3,002 loads, 4,790 crashes); those functions simply recompile in each process.
+(measured here: 3,002 loads; 3,416, the demo teacher's train step on 2026-12-22, and 4,790 crash);
+those functions simply recompile in each process.
 
 Where it applies: the CPU backend (entries of other backends go through jax's functions unchanged)
 and jaxlib versions in `AFFECTED_JAXLIB` (0.10.x, where the crash was observed and jax's cache
