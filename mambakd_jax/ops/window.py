@@ -67,7 +67,8 @@ def window_sort_order(coords: jax.Array, mask: jax.Array, spatial_shape: Sequenc
 
   LION's scalar key `(b*Nwin + win) * Wx*Wy*Wz + loc`. With `batch_size` given and the key
   space B * Nwin * Wvol below 2**31 it is sorted as one int32 key (padded rows keyed past
-  every valid one; ~2x faster on CPU); otherwise as a multi-key sort that cannot overflow.
+  every valid one) by `sparse.stable_argsort`, a native radix sort on CPU; otherwise as a multi-key
+  `lax.sort` that cannot overflow.
   Both give the same permutation (valid keys are unique, padded rows keep their row order).
   """
   _check_coords(coords, mask)
