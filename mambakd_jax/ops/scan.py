@@ -323,23 +323,21 @@ def _live_rows(keep):
 def _native_op(u, delta, A, B, C, D, keep, softplus, reverse):
   """(recurrence + D u) * keep with dt = softplus(delta) * keep, forward and adjoint each one native
   kernel (`ops/scan_cpu.py`), which skips fully masked rows itself. D (d,), keep (b, L) float 0 / 1."""
-  from mambakd_jax.ops import scan_cpu
-  return scan_cpu.core_fwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep, _live_rows(keep), reverse,
-                           softplus)[0]
+  return _native_op_fwd(u, delta, A, B, C, D, keep, softplus, reverse)[0]
 
 
 def _native_op_fwd(u, delta, A, B, C, D, keep, softplus, reverse):
   from mambakd_jax.ops import scan_cpu
-  y, starts = scan_cpu.core_fwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep, _live_rows(keep), reverse,
-                                softplus)
-  return y, (u, delta, A, B, C, D, keep, starts)
+  live = _live_rows(keep)
+  y, starts = scan_cpu.core_fwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep, live, reverse, softplus)
+  return y, (u, delta, A, B, C, D, keep, live, starts)
 
 
 def _native_op_bwd(softplus, reverse, res, g):
   from mambakd_jax.ops import scan_cpu
-  u, delta, A, B, C, D, keep, starts = res
+  u, delta, A, B, C, D, keep, live, starts = res
   du, d_delta, d_a, d_b, d_c, d_d = scan_cpu.core_bwd(u, delta, _rows_a(A, u.shape[0]), B, C, D, keep,
-                                                      _live_rows(keep), g, starts, reverse, softplus)
+                                                      live, g, starts, reverse, softplus)
   d_a = jnp.sum(d_a, axis=0).T if A.ndim == 2 else jnp.swapaxes(d_a, 1, 2)
   return du, d_delta, d_a, d_b, d_c, jnp.sum(d_d, axis=0), jnp.zeros_like(keep)
 

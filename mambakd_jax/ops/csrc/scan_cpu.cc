@@ -521,31 +521,28 @@ ffi::Error ArgsortImpl(ffi::Buffer<ffi::S32> keys, ffi::ResultBuffer<ffi::S32> p
 
 }  // namespace
 
+// The inputs both scan handlers take first (the arguments CheckShapes checks).
+static auto ScanInputs() {
+  return ffi::Ffi::Bind()
+      .Arg<ffi::Buffer<ffi::F32>>()   // u
+      .Arg<ffi::Buffer<ffi::F32>>()   // delta
+      .Arg<ffi::Buffer<ffi::F32>>()   // A
+      .Arg<ffi::Buffer<ffi::F32>>()   // B
+      .Arg<ffi::Buffer<ffi::F32>>()   // C
+      .Arg<ffi::Buffer<ffi::F32>>()   // Dskip
+      .Arg<ffi::Buffer<ffi::F32>>()   // keep
+      .Arg<ffi::Buffer<ffi::S32>>();  // live
+}
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanFwd, ScanFwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // u
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // delta
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // A
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // B
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // C
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // Dskip
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // keep
-                                  .Arg<ffi::Buffer<ffi::S32>>()   // live
+                              ScanInputs()
                                   .Attr<int64_t>("reverse")
                                   .Attr<int64_t>("softplus")
                                   .Ret<ffi::Buffer<ffi::F32>>()   // y
                                   .Ret<ffi::Buffer<ffi::F32>>()); // starts
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(MambakdScanBwd, ScanBwdImpl,
-                              ffi::Ffi::Bind()
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // u
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // delta
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // A
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // B
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // C
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // Dskip
-                                  .Arg<ffi::Buffer<ffi::F32>>()   // keep
-                                  .Arg<ffi::Buffer<ffi::S32>>()   // live
+                              ScanInputs()
                                   .Arg<ffi::Buffer<ffi::F32>>()   // cotangent of y
                                   .Arg<ffi::Buffer<ffi::F32>>()   // starts
                                   .Attr<int64_t>("reverse")
