@@ -9,8 +9,4 @@ from mambakd_jax.config import make_config
 
 
 def get_config(arg=None):
-  c = make_config(arg, name="teacher", width_3db=1, width_bb=1, width_dh=1, depth_3db=1)
-  # Its train step in one executable (3,416 object files at demo scale) is too large for the persistent
-  # compilation cache; split in two, both are cached (README "Benchmarks").
-  c.train.split_step = True
-  return c
+  return make_config(arg, name="teacher", width_3db=1, width_bb=1, width_dh=1, depth_3db=1)

@@ -353,9 +353,6 @@ def _train_config(scale: str) -> ml_collections.ConfigDict:
   # Forward in "bfloat16" (activations) with float32 params / optimiser state (train/loop.py
   # `mixed_precision`), for accelerators; "float32" everywhere by default.
   t.compute_dtype = "float32"
-  # True: the step as two executables, forward+loss and backward+update (train/step.py
-  # `make_split_step`), each small enough for the persistent compilation cache; one device only.
-  t.split_step = False
   if scale in SMALL_SCALES:
     # Demo: the student schedule of the default `run` (with the shipped teacher): 200 steps (4.4 epochs),
     # the shortest after which the students detect and KD showed on mAP (3 seeds, docs/results.md); 15.2

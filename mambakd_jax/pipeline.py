@@ -291,31 +291,13 @@ def detector_stage(config, train_ds, desc: str = "train", init_variables: Option
 
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
-  lr_fn = loop.lr_schedule(config.train, total)
+  step = precompile.Prepared(sharding.jit_data_parallel(
+      train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh), f"{desc} step")
   rep, dat = sharding.replicated(mesh), sharding.data_sharding(mesh)
-  state_abs = lambda: precompile.abstract(jax.eval_shape(make_state), rep)
-  if bool(config.train.get("split_step", False)) and mesh.size == 1:
-    # Two executables (train/step.py `make_split_step`); the update is compiled for the residual
-    # structure of the compiled forward it will be called with.
-    split = train_step.make_split_step(fns, lr_fn)
-    fwd = precompile.Prepared(jax.jit(split.forward), f"{desc} step forward")
-    upd = precompile.Prepared(jax.jit(split.update), f"{desc} step update")
-
-    def step(state, batch):
-      return upd(state, fwd(state, batch))
-
-    def prepare(pre: precompile.Precompiler, batch) -> None:
-      f = pre.prepare(fwd, state_abs, precompile.abstract(batch, dat))
-      if f is not None:
-        pre.prepare(upd, state_abs, lambda: f.result().out_info)
-
-    return Stage(config, desc, sampler, total, mesh, make_state, step, (), prepare)
-  if bool(config.train.get("split_step", False)):
-    _log(f"{desc}: train.split_step needs one device; {mesh.size} devices run the step as one executable")
-  step = precompile.Prepared(sharding.jit_data_parallel(train_step.make_step(fns, lr_fn), mesh), f"{desc} step")
 
   def prepare(pre: precompile.Precompiler, batch) -> None:
-    pre.prepare(step, state_abs, precompile.abstract(batch, dat))
+    pre.prepare(step, lambda: precompile.abstract(jax.eval_shape(make_state), rep),
+                precompile.abstract(batch, dat))
 
   return Stage(config, desc, sampler, total, mesh, make_state, step, (), prepare)
 

@@ -269,8 +269,7 @@ class _UncutShare:
 # Keys that do not change what a run computes (bookkeeping, parallelism, paths).
 _NOT_RUN_SHAPING = frozenset({
     "train.ckpt_every_steps", "train.keep_checkpoints", "train.log_every_steps", "train.eval_every_epochs",
-    "train.max_nonfinite_in_row", "train.mesh_axes", "train.split_step", "data.root", "data.num_workers",
-    "data.synthetic.workers"})
+    "train.max_nonfinite_in_row", "train.mesh_axes", "data.root", "data.num_workers", "data.synthetic.workers"})
 ALLOW_CHANGED_RUN_ENV = "MAMBAKD_ALLOW_CHANGED_RUN"
 
 # Dataset counter -> (dataset attribute holding the limit, what happened).

@@ -3,7 +3,6 @@
     step = make_step(fns, lr_fn)                  # step(state, batch)
     step = make_step(fns, lr_fn, kd)              # step(state, teacher_out, batch)
     step = make_step(fns, lr_fn, kd, teacher_fns) # step(state, teacher_variables, batch)
-    split = make_split_step(fns, lr_fn)           # split(state, batch) = split.update(state, split.forward(state, batch))
 
 `kd` is a `KDMethod` (`mambakd_jax/distill/registry.py` builds one from `config.distill.method`).
 With it, `state.params = {"detector": student params, kd.param_key: the method's own params}` and
@@ -18,7 +17,6 @@ import dataclasses
 from typing import Any, Callable, Dict, Mapping, Optional, Tuple
 
 import jax
-import jax.numpy as jnp
 
 from mambakd_jax.train.state import TrainState, global_norm
 
@@ -94,9 +92,17 @@ def make_step(fns, lr_fn: Optional[Callable] = None, kd: Optional[KDMethod] = No
 
     def train_step(state: TrainState, batch: Batch):
       rng, step_rng = jax.random.split(state.rng)
-      (loss, (metrics, bs)), grads = jax.value_and_grad(_detector_loss(fns, state, batch, step_rng),
-                                                        has_aux=True)(state.params)
-      return _detector_update(state, grads, loss, metrics, bs, rng, lr_fn)
+
+      def loss_of(params):
+        out, bs = fns.apply({"params": params, "batch_stats": state.batch_stats}, batch, True, step_rng)
+        loss, metrics = fns.loss(out, batch)
+        return loss, (metrics, bs)
+
+      (loss, (metrics, bs)), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
+      new = state.apply_gradients_if_finite(grads, loss, bs, rng)
+      metrics = dict(metrics)
+      metrics.update(loss=loss, grad_norm=global_norm(grads))
+      return new, _finish(metrics, new, state, lr_fn)
 
     return train_step
 
@@ -130,59 +136,6 @@ def make_step(fns, lr_fn: Optional[Callable] = None, kd: Optional[KDMethod] = No
     return kd_step(state, fwd(teacher_variables, batch), batch)
 
   return one_function_step
-
-
-def _detector_loss(fns, state: TrainState, batch: Batch, step_rng: jax.Array) -> Callable:
-  """params -> (detection loss, (metrics, new batch_stats)) of `fns` in train mode on `batch`."""
-
-  def loss_of(params):
-    out, bs = fns.apply({"params": params, "batch_stats": state.batch_stats}, batch, True, step_rng)
-    loss, metrics = fns.loss(out, batch)
-    return loss, (metrics, bs)
-
-  return loss_of
-
-
-def _detector_update(state: TrainState, grads, loss, metrics, bs, rng, lr_fn: Optional[Callable]):
-  new = state.apply_gradients_if_finite(grads, loss, bs, rng)
-  metrics = dict(metrics)
-  metrics.update(loss=loss, grad_norm=global_norm(grads))
-  return new, _finish(metrics, new, state, lr_fn)
-
-
-@dataclasses.dataclass(frozen=True)
-class SplitStep:
-  """`make_step(fns, lr_fn)` as two functions to jit apart.
-
-  forward(state, batch) -> residuals: (loss, metrics, batch_stats, next rng, the `jax.vjp` function).
-  update(state, residuals) -> (state, metrics), the same as `make_step`'s step.
-  A jitted `update` is traced for the pytree structure of the residuals it receives, and that
-  structure holds the forward's trace: give it the outputs of one compiled forward (to compile it
-  ahead, its `out_info`), not of another trace of `forward`.
-  """
-
-  forward: Callable
-  update: Callable
-
-  def __call__(self, state: TrainState, batch: Batch):
-    return self.update(state, self.forward(state, batch))
-
-
-def make_split_step(fns, lr_fn: Optional[Callable] = None) -> SplitStep:
-  """The detector step of `make_step(fns, lr_fn)` (no KD) as a `SplitStep`."""
-
-  def forward(state: TrainState, batch: Batch):
-    rng, step_rng = jax.random.split(state.rng)
-    loss, vjp_fn, (metrics, bs) = jax.vjp(_detector_loss(fns, state, batch, step_rng), state.params,
-                                          has_aux=True)
-    return loss, metrics, bs, rng, vjp_fn
-
-  def update(state: TrainState, residuals):
-    loss, metrics, bs, rng, vjp_fn = residuals
-    (grads,) = vjp_fn(jnp.ones_like(loss))
-    return _detector_update(state, grads, loss, metrics, bs, rng, lr_fn)
-
-  return SplitStep(forward, update)
 
 
 def _finish(metrics: Dict[str, Any], new: TrainState, old: TrainState, lr_fn: Optional[Callable]) -> Metrics:
