@@ -23,6 +23,10 @@ compiled (lazily, as in training) and the step time is the mean over the batches
   stacked:    the configs as they are with backbone3d.stack_directions = True (each Mamba layer's x / y
               passes as one nn.scan over stacked parameters: fewer kernels to compile).
 
+--cache DIR: the children use the persistent compilation cache in DIR instead of none; run the same
+command twice and the second run's compile column is the time to load the executables, with the
+number of cache hits and misses in each row ("every demo executable loads from the cache").
+
 Each row also gives the step's kernel (system) CPU time and minor page faults per run.
 
 --profile DIR: after timing, each child traces 2 more runs of its step (jax.profiler, perfetto
@@ -76,11 +80,14 @@ def _cost(compiled) -> dict:
 
 
 def _object_count(compiled):
-  from mambakd_jax.compile_cache import object_count
+  """[object files, linked object files] of a compiled executable (a list of them for a composed
+  step); a loaded cache entry serializes without its objects (0)."""
+  from mambakd_jax.compile_cache import linked_object_count, object_count
   if hasattr(compiled, "objects"):
     return compiled.objects()
   try:
-    return object_count(compiled.runtime_executable().serialize())
+    ser = compiled.runtime_executable().serialize()
+    return [object_count(ser), linked_object_count(ser)]
   except Exception:
     return None
 
@@ -178,9 +185,20 @@ def top_ops(trace_dir: str, top: int = 20) -> dict:
 
 
 def child(step: str, variant: str, scale: str, student: str, batches: int, repeats: int, workdir: str,
-          profile: str = "") -> dict:
+          profile: str = "", cache: str = "") -> dict:
   """One measurement (runs in its own process)."""
   import jax
+  events = {"hits": 0, "misses": 0}
+  if cache:
+    from mambakd_jax.compile_cache import enable_compilation_cache
+
+    def count(event, **kwargs):
+      if event == "/jax/compilation_cache/cache_hits":
+        events["hits"] += 1
+      elif event == "/jax/compilation_cache/cache_misses":
+        events["misses"] += 1
+    jax.monitoring.register_event_listener(count)
+    enable_compilation_cache(cache)
   import jax.numpy as jnp
   import numpy as np
   from mambakd_jax.models.initialize import fast_init
@@ -280,6 +298,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
       "sys_s": round(float(np.mean(sys_s)), 3), "minor_faults": int(np.mean(faults)),
       "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
+      "cache": {"dir": cache, **events} if cache else None,
       "top_ops": ops,
   }
 
@@ -318,12 +337,13 @@ def main() -> None:
   ap.add_argument("--workdir", default="/tmp/mambakd_bench_steps")
   ap.add_argument("--json", default="", help="also write all rows to this JSON file")
   ap.add_argument("--profile", default="", help="trace each step into this folder; print its top ops")
+  ap.add_argument("--cache", default="", help="persistent compilation cache folder for the children (default: none)")
   ap.add_argument("--child", default="", help=argparse.SUPPRESS)
   args = ap.parse_args()
   if args.child:
     step, variant = args.child.split(":")
     print("RESULT " + json.dumps(child(step, variant, args.scale, args.student, args.batches, args.repeats,
-                                       args.workdir, args.profile)), flush=True)
+                                       args.workdir, args.profile, args.cache)), flush=True)
     return
   import jax
   lim = machine_limits()
@@ -336,7 +356,8 @@ def main() -> None:
     for variant in [v.strip() for v in args.variants.split(",") if v.strip()]:
       cmd = [sys.executable, os.path.abspath(__file__), "--child", f"{step}:{variant}", "--scale", args.scale,
              "--student", args.student, "--batches", str(args.batches), "--repeats", str(args.repeats),
-             "--workdir", args.workdir] + (["--profile", os.path.abspath(args.profile)] if args.profile else [])
+             "--workdir", args.workdir] + (["--profile", os.path.abspath(args.profile)] if args.profile else []) \
+          + (["--cache", os.path.abspath(args.cache)] if args.cache else [])
       c_env = dict(env)
       if variant == "default_malloc":
         c_env.pop("GLIBC_TUNABLES", None)
@@ -354,7 +375,8 @@ def main() -> None:
       print(f"{step:8s} {variant:14s} step {r['step_s']:7.3f} s | compile <= {r['compile_s_max']:6.1f} s | "
             f"peak RSS {r['peak_rss_gb']:5.2f} GB | sys {r['sys_s']:.2f} s, {r['minor_faults']} faults | rungs {sorted(int(v) for v in r['rungs'])} | "
             f"{r['achieved_gflops']:6.2f} GFLOP/s ({pct:.1f} % of matmul peak), {r['achieved_gbs']:6.2f} GB/s | "
-            f"objects {[v['objects'] for v in r['rungs'].values()]}", flush=True)
+            f"objects {[v['objects'] for v in r['rungs'].values()]}"
+            + (f" | cache hits {r['cache']['hits']}, misses {r['cache']['misses']}" if r.get("cache") else ""), flush=True)
       ops = r.get("top_ops") or {}
       if ops:
         print(f"    profile: {ops['op_ms']:.0f} ms of op self time over 2 runs; by op kind | by module / primitive")

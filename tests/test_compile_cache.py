@@ -11,11 +11,12 @@ import pytest
 from mambakd_jax import compile_cache
 
 
-def _multi_kernel_fn(tag: float, layers: int = 6):
-  """A function XLA:CPU compiles into several kernels (reductions split the fusions)."""
+def _multi_kernel_fn(tag: float, layers: int = 6, op=jnp.cos):
+  """A function XLA:CPU compiles into several kernels (reductions split the fusions); with `op` =
+  jnp.cos each kernel calls libm's cosf (a linked object file)."""
   def f(x):
     for i in range(layers):
-      x = jnp.tanh(x * (tag + i)) - jnp.max(x, axis=i % 2, keepdims=True)
+      x = op(x * (tag + i)) - jnp.max(x, axis=i % 2, keepdims=True)
     return x
   return f
 
@@ -44,6 +45,38 @@ def test_serialized_cpu_executable_objects_grow_with_kernels():
   assert 2 <= small < big
 
 
+def _serialized(fn, *args) -> bytes:
+  return jax.jit(fn).lower(*args).compile().runtime_executable().serialize()
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="object files of XLA:CPU executables")
+def test_linked_objects_are_the_kernels_that_call_outside_symbols():
+  tag, x = _fresh_tag(), jnp.ones((8, 8))
+  with_cos = _serialized(_multi_kernel_fn(tag, 12), x)
+  arithmetic = _serialized(_multi_kernel_fn(tag, 12, op=lambda v: v * v + 1.0), x)
+  n_cos, n_arith = compile_cache.object_count(with_cos), compile_cache.object_count(arithmetic)
+  assert n_cos >= 12 and n_arith >= 12
+  assert compile_cache.linked_object_count(with_cos) >= 12   # one cosf call per layer's kernel
+  assert compile_cache.linked_object_count(arithmetic) <= 1
+  assert compile_cache.linked_object_count(b"x\x7fELF\x00truncated") == 1   # unreadable: counted
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="object files of XLA:CPU executables")
+def test_optimizer_update_links_few_objects():
+  """The update of a 300-leaf model: the one-cycle schedule's cos is not copied into every leaf's
+  kernel (each copy would be a linked object file, and ~1,000 of them crash the cached load)."""
+  from mambakd_jax.train import optim
+  params = {f"layer{i}": {"kernel": jnp.full((6, 4), float(i)), "bias": jnp.zeros((4,))} for i in range(150)}
+  tx = optim.adam_onecycle(100)
+
+  def update(g, st, p):
+    u, st = tx.update(g, st, p)
+    return jax.tree.map(jnp.add, p, u), st
+  ser = _serialized(update, params, tx.init(params), params)
+  assert compile_cache.object_count(ser) >= 150
+  assert compile_cache.linked_object_count(ser) <= 5
+
+
 class _FakeBackend:
   def __init__(self, platform):
     self.platform = platform
@@ -68,7 +101,7 @@ def test_guarded_read_treats_oversized_entry_as_miss():
     return ("executable", 1)
 
   guarded = compile_cache._guarded_read(read, lambda backend: FakeCache(), lambda b: b, lambda b: (b, 1),
-                                        max_objects=3)
+                                        max_linked=3)
   cpu = _FakeBackend("cpu")
   assert guarded("small", None, cpu, None) == ("executable", 1)
   assert guarded("big", None, cpu, None) == (None, None)
@@ -93,7 +126,7 @@ def test_guarded_write_skips_only_oversized_cpu_executables():
   def write(key, module_name, executable, backend, compile_time):
     written.append(key)
 
-  guarded = compile_cache._guarded_write(write, max_objects=3)
+  guarded = compile_cache._guarded_write(write, max_linked=3)
   guarded("small", "m", FakeExecutable(2), _FakeBackend("cpu"), 1)
   guarded("big", "m", FakeExecutable(5), _FakeBackend("cpu"), 1)
   guarded("big_gpu", "m", FakeExecutable(5), _FakeBackend("gpu"), 1)
@@ -130,10 +163,10 @@ def test_oversized_executables_are_not_written_to_the_persistent_cache():
     def refused(x):
       return _multi_kernel_fn(tag + 0.5)(x)
 
-    compile_cache.guard_oversized_entries(max_objects=10_000)
+    compile_cache.guard_oversized_entries(max_linked=10_000)
     want = np.asarray(jax.jit(make_kept())(x))
     assert _entries(cache_dir, "kept"), "a small executable is cached"
-    compile_cache.guard_oversized_entries(max_objects=1)
+    compile_cache.guard_oversized_entries(max_linked=1)
     jax.jit(refused)(x).block_until_ready()
     assert not _entries(cache_dir, "refused"), "an executable over the limit is not cached"
     # an existing entry over the (now lower) limit is a miss: recompiled, same values, no crash
@@ -148,7 +181,7 @@ def test_oversized_executables_are_not_written_to_the_persistent_cache():
         compile_cache._load = real_load
       return reads
     assert not loads_of_kept(), "the oversized entry was not handed to jax's loader"
-    compile_cache.guard_oversized_entries(max_objects=10_000)
+    compile_cache.guard_oversized_entries(max_linked=10_000)
     assert len(loads_of_kept()) == 1, "within the limit the entry is loaded from the cache"
   finally:
     compile_cache.guard_oversized_entries()

@@ -130,6 +130,14 @@ def adam_onecycle(total_steps: int, lr: float = 0.003, weight_decay: float = 0.0
   b2 = float(betas[1])
   clip = float(grad_clip) if grad_clip and grad_clip > 0 else None
 
+  # The schedules as tables indexed by the update count (the phase is clipped from step total_steps
+  # on): XLA would otherwise copy each scalar cos into every one of the ~1,000 per-leaf kernels of the
+  # update, and each kernel that calls libm deepens the recursive link that loads a cached CPU
+  # executable (mambakd_jax/compile_cache.py).
+  steps = np.arange(total_steps + 1)
+  lr_table = np.asarray(onecycle_lr(steps, total_steps, lr, div_factor, pct_start), np.float32)
+  b1_table = np.asarray(onecycle_momentum(steps, total_steps, moms, pct_start), np.float32)
+
   def init_fn(params):
     flat, _ = ravel_pytree(params)
     return AdamOneCycleState(count=jnp.zeros([], jnp.int32), mu=jnp.zeros_like(flat), nu=jnp.zeros_like(flat))
@@ -143,8 +151,8 @@ def adam_onecycle(total_steps: int, lr: float = 0.003, weight_decay: float = 0.0
     if clip is not None:
       norm = jnp.sqrt(jnp.sum(jnp.square(g)))
       g = jnp.where(norm > clip, g * (clip / jnp.maximum(norm, 1e-30)), g)
-    b1 = onecycle_momentum(state.count, total_steps, moms, pct_start)
-    cur_lr = onecycle_lr(state.count, total_steps, lr, div_factor, pct_start)
+    i = jnp.clip(state.count, 0, total_steps)
+    b1, cur_lr = jnp.asarray(b1_table)[i], jnp.asarray(lr_table)[i]
     count = state.count + 1
     mu = b1 * state.mu + (1.0 - b1) * g
     nu = b2 * state.nu + (1.0 - b2) * jnp.square(g)
