@@ -96,3 +96,25 @@ def test_bad_arguments():
     optim.onecycle_lr(0, 0, 0.1)
   with pytest.raises(ValueError, match="lr"):
     optim.adam_onecycle(10, lr=-1.0)
+
+
+def test_update_uses_the_scalar_schedule_bit_for_bit():
+  """The update reads lr / beta1 from tables: from zero moments and a unit gradient (no weight decay,
+  no clipping), the new first moment is exactly 1 - beta1(count) of the jitted scalar schedule and the
+  update is -lr(count) times the Adam step, at every count (past the end too)."""
+  total = 37
+  tx = optim.adam_onecycle(total, lr=0.003, weight_decay=0.0, grad_clip=0.0)
+  params = {"w": jnp.zeros((3,))}
+  lr_at = jax.jit(lambda s: optim.onecycle_lr(s, total, 0.003, 10.0, 0.4))
+  b1_at = jax.jit(lambda s: optim.onecycle_momentum(s, total, (0.95, 0.85), 0.4))
+  upd = jax.jit(tx.update)
+  for count in (0, 5, 14, 36, 37, 50):   # 50: past the end, clipped like the schedule's phase
+    st = optim.AdamOneCycleState(count=jnp.int32(count), mu=jnp.zeros((3,)), nu=jnp.zeros((3,)))
+    u, new = upd({"w": jnp.ones((3,))}, st, params)
+    b1 = b1_at(jnp.int32(count))
+    np.testing.assert_array_equal(np.asarray(new.mu), np.full(3, np.float32(1.0) - np.asarray(b1), np.float32))
+    c = np.float32(count + 1)
+    mu, nu = 1.0 - np.asarray(b1, np.float32), np.float32(1.0 - 0.99)
+    step = (mu / (1 - np.power(np.asarray(b1, np.float32), c))) / (np.sqrt(nu / (1 - np.float32(0.99) ** c)) + 1e-8)
+    np.testing.assert_allclose(np.asarray(u["w"]), np.full(3, -np.asarray(lr_at(jnp.int32(count))) * step),
+                               rtol=1e-5)
