@@ -67,7 +67,7 @@ def test_optimizer_update_links_few_objects():
   kernel (each copy would be a linked object file, and ~1,000 of them crash the cached load)."""
   from mambakd_jax.train import optim
   params = {f"layer{i}": {"kernel": jnp.full((6, 4), float(i)), "bias": jnp.zeros((4,))} for i in range(150)}
-  tx = optim.adam_onecycle(100)
+  tx = optim.adam_onecycle(100, lr=0.003 * _fresh_tag())   # a new cache key: compiled, not loaded
 
   def update(g, st, p):
     u, st = tx.update(g, st, p)

@@ -134,10 +134,12 @@ def adam_onecycle(total_steps: int, lr: float = 0.003, weight_decay: float = 0.0
   # on): XLA would otherwise copy each scalar cos into every one of the ~1,000 per-leaf kernels of the
   # update, and each kernel that calls libm deepens the recursive link that loads a cached CPU
   # executable (mambakd_jax/compile_cache.py). One step at a time (lax.map): each entry equals, bit for
-  # bit, the scalar schedule jitted at that step.
-  steps = jnp.arange(total_steps + 1, dtype=jnp.int32)
-  lr_table = np.asarray(jax.lax.map(lambda s: onecycle_lr(s, total_steps, lr, div_factor, pct_start), steps))
-  b1_table = np.asarray(jax.lax.map(lambda s: onecycle_momentum(s, total_steps, moms, pct_start), steps))
+  # bit, the scalar schedule jitted at that step; evaluated now even when the optimizer is built
+  # inside a trace.
+  with jax.ensure_compile_time_eval():
+    steps = jnp.arange(total_steps + 1, dtype=jnp.int32)
+    lr_table = np.asarray(jax.lax.map(lambda s: onecycle_lr(s, total_steps, lr, div_factor, pct_start), steps))
+    b1_table = np.asarray(jax.lax.map(lambda s: onecycle_momentum(s, total_steps, moms, pct_start), steps))
 
   def init_fn(params):
     flat, _ = ravel_pytree(params)
