@@ -79,7 +79,7 @@ def _has_undefined_symbol(blob: bytes, off: int) -> bool:
   shoff, = struct.unpack_from("<Q", blob, off + 0x28)
   shentsize, shnum = struct.unpack_from("<HH", blob, off + 0x3A)
   sections = [struct.unpack_from("<IIQQQQIIQQ", blob, off + shoff + k * shentsize) for k in range(shnum)]
-  for _, kind, _, _, sym_off, sym_size, link, _, _, entsize in sections:
+  for _, kind, _, _, sym_off, sym_size, _, _, _, entsize in sections:
     if kind != _SHT_SYMTAB:
       continue
     for k in range(sym_size // (entsize or 24)):
