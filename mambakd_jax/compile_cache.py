@@ -82,8 +82,9 @@ def _has_undefined_symbol(blob: bytes, off: int) -> bool:
   for _, kind, _, _, sym_off, sym_size, _, _, _, entsize in sections:
     if kind != _SHT_SYMTAB:
       continue
-    for k in range(sym_size // (entsize or 24)):
-      name, _, _, shndx = struct.unpack_from("<IBBH", blob, off + sym_off + k * (entsize or 24))
+    entsize = entsize or 24   # sizeof(Elf64_Sym)
+    for k in range(sym_size // entsize):
+      name, _, _, shndx = struct.unpack_from("<IBBH", blob, off + sym_off + k * entsize)
       if name and shndx == 0:   # SHN_UNDEF
         return True
   return False

@@ -126,7 +126,6 @@ def adam_onecycle(total_steps: int, lr: float = 0.003, weight_decay: float = 0.0
   """
   if lr <= 0 or weight_decay < 0:
     raise ValueError(f"lr must be > 0 and weight_decay >= 0, got lr={lr}, weight_decay={weight_decay}")
-  onecycle_lr(0, total_steps, lr, div_factor, pct_start)   # validates total_steps / pct_start
   b2 = float(betas[1])
   clip = float(grad_clip) if grad_clip and grad_clip > 0 else None
 
@@ -137,9 +136,10 @@ def adam_onecycle(total_steps: int, lr: float = 0.003, weight_decay: float = 0.0
   # bit, the scalar schedule jitted at that step; evaluated now even when the optimizer is built
   # inside a trace.
   with jax.ensure_compile_time_eval():
-    steps = jnp.arange(total_steps + 1, dtype=jnp.int32)
-    lr_table = np.asarray(jax.lax.map(lambda s: onecycle_lr(s, total_steps, lr, div_factor, pct_start), steps))
-    b1_table = np.asarray(jax.lax.map(lambda s: onecycle_momentum(s, total_steps, moms, pct_start), steps))
+    lr_table, b1_table = (np.asarray(t) for t in jax.lax.map(   # also validates total_steps / pct_start
+        lambda s: (onecycle_lr(s, total_steps, lr, div_factor, pct_start),
+                   onecycle_momentum(s, total_steps, moms, pct_start)),
+        jnp.arange(total_steps + 1, dtype=jnp.int32)))
 
   def init_fn(params):
     flat, _ = ravel_pytree(params)
