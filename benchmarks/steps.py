@@ -29,7 +29,8 @@ compiled (lazily, as in training) and the step time is the mean over the batches
 command twice and the second run's compile column is the time to load the executables, with the
 number of cache hits and misses in each row ("every demo executable loads from the cache").
 
-Each row also gives the step's kernel (system) CPU time and minor page faults per run.
+Each row also gives the step's kernel (system) CPU time and minor page faults per run, and the cores
+busy: the process's CPU seconds (user + system) per wall second of a run (at most the core count).
 
 --profile DIR: after timing, each child traces 2 more runs of its step (jax.profiler, perfetto
 trace and HLO under DIR/<step>_<variant>) and prints where the op time went, by op kind and by
@@ -245,7 +246,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       args_of = lambda b: (state, t_vars, b)
 
   rungs = {}
-  sys_s, faults = [], []   # per timed run: kernel CPU seconds, minor page faults
+  sys_s, faults, busy = [], [], []   # per timed run: kernel CPU seconds, minor page faults, cores busy
   for hb in host_batches:
     v = int(hb["voxel_coords"].shape[1])
     jb = {k: jnp.asarray(x) for k, x in hb.items()}
@@ -264,9 +265,11 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       u0 = resource.getrusage(resource.RUSAGE_SELF)
       t0 = time.perf_counter()
       jax.block_until_ready(r["compiled"](*args_of(jb)))
-      best = min(best, time.perf_counter() - t0)
+      wall = time.perf_counter() - t0
+      best = min(best, wall)
       u1 = resource.getrusage(resource.RUSAGE_SELF)
       sys_s.append(u1.ru_stime - u0.ru_stime)
+      busy.append((u1.ru_utime - u0.ru_utime + u1.ru_stime - u0.ru_stime) / wall)
       faults.append(u1.ru_minflt - u0.ru_minflt)
     r["times"].append(best)
   ops = []
@@ -299,6 +302,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
       "achieved_gflops": round(flops / step_s / 1e9, 2), "achieved_gbs": round(nbytes / step_s / 1e9, 2),
       "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
       "sys_s": round(float(np.mean(sys_s)), 3), "minor_faults": int(np.mean(faults)),
+      "cores_busy": round(float(np.mean(busy)), 2),
       "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
       "cache": {"dir": cache, **events} if cache else None,
       "top_ops": ops,
@@ -377,7 +381,8 @@ def main() -> None:
       rows.append(r)
       pct = 100 * r["achieved_gflops"] / lim["matmul_gflops"] if lim["matmul_gflops"] else 0.0
       print(f"{step:8s} {variant:14s} step {r['step_s']:7.3f} s | compile <= {r['compile_s_max']:6.1f} s | "
-            f"peak RSS {r['peak_rss_gb']:5.2f} GB | sys {r['sys_s']:.2f} s, {r['minor_faults']} faults | rungs {sorted(int(v) for v in r['rungs'])} | "
+            f"peak RSS {r['peak_rss_gb']:5.2f} GB | sys {r['sys_s']:.2f} s, {r['minor_faults']} faults | "
+            f"{r.get('cores_busy', 0):.2f} cores busy | rungs {sorted(int(v) for v in r['rungs'])} | "
             f"{r['achieved_gflops']:6.2f} GFLOP/s ({pct:.1f} % of matmul peak), {r['achieved_gbs']:6.2f} GB/s | "
             f"objects {[v['objects'] for v in r['rungs'].values()]}"
             + (f" | cache hits {r['cache']['hits']}, misses {r['cache']['misses']}" if r.get("cache") else ""), flush=True)
