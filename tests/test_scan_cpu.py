@@ -25,9 +25,11 @@ def test_builds_where_a_compiler_exists():
 
 
 @pytest.mark.parametrize("reverse", [False, True])
-@pytest.mark.parametrize("rows,length,d_inner,per_row", [(3, 150, 5, False), (64, 130, 32, True)])
+@pytest.mark.parametrize("rows,length,d_inner,per_row", [(3, 150, 5, False), (4, 70, 13, False),
+                                                         (64, 130, 32, True)])
 def test_native_matches_naive_and_sequential_grads(reverse, rows, length, d_inner, per_row):
-  """L spans 3 chunks of 64 (the last ragged); (64, 130, 32, 16) runs the rows on 2+ threads."""
+  """L spans 3 chunks of 64 (the last ragged); (64, 130, 32, 16) runs the rows on 2+ threads; the kernel
+  takes channels in blocks of 8: d_inner 5 is all remainder, 13 one block and a remainder, 32 four blocks."""
   if not scan_cpu.available():
     pytest.skip(scan_cpu.unavailable_reason())
   rng = np.random.default_rng(rows + length)

@@ -24,6 +24,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <thread>
 #include <vector>
 
@@ -160,34 +161,60 @@ inline void PrepareStep(int64_t D, const float* __restrict delta_t, const float*
   for (int64_t di = 0; di < D; ++di) dtu[di] = dt[di] * u_t[di];
 }
 
+typedef float V8 __attribute__((vector_size(32)));
+constexpr int64_t kLanes = 8;
+
+inline V8 Load8(const float* p) {
+  V8 v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+inline void Store8(float* p, V8 v) { std::memcpy(p, &v, sizeof v); }
+
 // One step of the recurrence for one row: h <- exp(dt A) h + (dt u) B, acc = sum_n C h. The state
-// and A are laid out (N, D), so every inner loop runs over the contiguous channel axis. With
-// `decay`, the step's exp(dt A) are stored there too.
+// and A are laid out (N, D), so every inner loop runs over the contiguous channel axis; channels go
+// in blocks of kLanes whose dt, dt u and acc stay in registers over all n (the sum over n is in the
+// same order for every channel as in the scalar tail). With `decay`, the step's exp(dt A) are
+// stored there too.
 inline void Step(int64_t D, int64_t N, const float* __restrict dt, const float* __restrict dtu,
                  const float* __restrict a_r, const float* __restrict b_t, const float* __restrict c_t,
                  float* __restrict h, float* __restrict acc, float* __restrict decay = nullptr) {
-  for (int64_t di = 0; di < D; ++di) acc[di] = 0.f;
-  for (int64_t ni = 0; ni < N; ++ni) {
-    const float bn = b_t[ni], cn = c_t[ni];
-    const float* __restrict an = a_r + ni * D;
-    float* __restrict hn = h + ni * D;
-    if (decay != nullptr) {
-      float* __restrict dn = decay + ni * D;
-      for (int64_t di = 0; di < D; ++di) {
-        const float a = FastExp(dt[di] * an[di]);
-        const float hv = a * hn[di] + dtu[di] * bn;
-        dn[di] = a;
-        hn[di] = hv;
-        acc[di] += hv * cn;
-      }
-    } else {
-      for (int64_t di = 0; di < D; ++di) {
-        const float hv = FastExp(dt[di] * an[di]) * hn[di] + dtu[di] * bn;
-        hn[di] = hv;
-        acc[di] += hv * cn;
-      }
+  int64_t d0 = 0;
+  for (; d0 + kLanes <= D; d0 += kLanes) {
+    const V8 dtv = Load8(dt + d0), dtuv = Load8(dtu + d0);
+    V8 accv = {};
+    for (int64_t ni = 0; ni < N; ++ni) {
+      const V8 x = dtv * Load8(a_r + ni * D + d0);
+      V8 a;
+      for (int64_t l = 0; l < kLanes; ++l) a[l] = FastExp(x[l]);
+      const V8 hv = a * Load8(h + ni * D + d0) + dtuv * b_t[ni];
+      if (decay != nullptr) Store8(decay + ni * D + d0, a);
+      Store8(h + ni * D + d0, hv);
+      accv += hv * c_t[ni];
     }
+    Store8(acc + d0, accv);
   }
+  for (; d0 < D; ++d0) {
+    float accd = 0.f;
+    for (int64_t ni = 0; ni < N; ++ni) {
+      const float a = FastExp(dt[d0] * a_r[ni * D + d0]);
+      const float hv = a * h[ni * D + d0] + dtu[d0] * b_t[ni];
+      if (decay != nullptr) decay[ni * D + d0] = a;
+      h[ni * D + d0] = hv;
+      accd += hv * c_t[ni];
+    }
+    acc[d0] = accd;
+  }
+}
+
+// dB_t[n] and dC_t[n] are sums over channels: they are kept as 8 partial sums in one AVX2-sized
+// vector and added in a fixed order at the end (a single running float sum cannot be vectorised
+// without reordering it, and its chain of dependent adds would bound the whole loop).
+inline float SumLanes(V8 v) {
+  float s = 0.f;
+  for (int64_t l = 0; l < kLanes; ++l) s += v[l];
+  return s;
 }
 
 // The adjoint of one state index n at one step, over all channels: accumulates dA[n, :], the two
@@ -198,20 +225,32 @@ inline void AdjointState(int64_t D, float bn, float cn, const float* __restrict 
                          const float* __restrict ht, const float* __restrict hp,
                          float* __restrict cd, float* __restrict dan, float* __restrict sum_gb,
                          float* __restrict sum_qa, float* db_out, float* dc_out) {
-  float db = 0.f, dc = 0.f;
-  for (int64_t di = 0; di < D; ++di) {
-    const float a = decay_n[di];
-    const float g = cn * dy_t[di] + cd[di];
-    const float q = g * a * hp[di];
-    sum_gb[di] += g * bn;
-    sum_qa[di] += q * an[di];
-    dan[di] += q * dt_t[di];
-    db += g * dtu_t[di];
-    dc += dy_t[di] * ht[di];
-    cd[di] = a * g;
+  V8 db = {}, dc = {};
+  int64_t d0 = 0;
+  for (; d0 + kLanes <= D; d0 += kLanes) {
+    const V8 a = Load8(decay_n + d0), dy = Load8(dy_t + d0);
+    const V8 g = cn * dy + Load8(cd + d0);
+    const V8 q = g * a * Load8(hp + d0);
+    Store8(sum_gb + d0, Load8(sum_gb + d0) + g * bn);
+    Store8(sum_qa + d0, Load8(sum_qa + d0) + q * Load8(an + d0));
+    Store8(dan + d0, Load8(dan + d0) + q * Load8(dt_t + d0));
+    db += g * Load8(dtu_t + d0);
+    dc += dy * Load8(ht + d0);
+    Store8(cd + d0, a * g);
   }
-  *db_out = db;
-  *dc_out = dc;
+  for (; d0 < D; ++d0) {  // channels past the last multiple of kLanes go to lane 0
+    const float a = decay_n[d0];
+    const float g = cn * dy_t[d0] + cd[d0];
+    const float q = g * a * hp[d0];
+    sum_gb[d0] += g * bn;
+    sum_qa[d0] += q * an[d0];
+    dan[d0] += q * dt_t[d0];
+    db[0] += g * dtu_t[d0];
+    dc[0] += dy_t[d0] * ht[d0];
+    cd[d0] = a * g;
+  }
+  *db_out = SumLanes(db);
+  *dc_out = SumLanes(dc);
 }
 
 ffi::Error CheckShapes(ffi::Buffer<ffi::F32>& u, ffi::Buffer<ffi::F32>& delta, ffi::Buffer<ffi::F32>& A,
