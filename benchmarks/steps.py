@@ -382,7 +382,7 @@ def main() -> None:
       pct = 100 * r["achieved_gflops"] / lim["matmul_gflops"] if lim["matmul_gflops"] else 0.0
       print(f"{step:8s} {variant:14s} step {r['step_s']:7.3f} s | compile <= {r['compile_s_max']:6.1f} s | "
             f"peak RSS {r['peak_rss_gb']:5.2f} GB | sys {r['sys_s']:.2f} s, {r['minor_faults']} faults | "
-            f"{r.get('cores_busy', 0):.2f} cores busy | rungs {sorted(int(v) for v in r['rungs'])} | "
+            f"{r['cores_busy']:.2f} cores busy | rungs {sorted(int(v) for v in r['rungs'])} | "
             f"{r['achieved_gflops']:6.2f} GFLOP/s ({pct:.1f} % of matmul peak), {r['achieved_gbs']:6.2f} GB/s | "
             f"objects {[v['objects'] for v in r['rungs'].values()]}"
             + (f" | cache hits {r['cache']['hits']}, misses {r['cache']['misses']}" if r.get("cache") else ""), flush=True)

@@ -33,15 +33,9 @@ def parse_seeds(s: str) -> List[int]:
   """"0,1,2" or "3" (= 0..2; a single seed k is "k,") -> list of ints, printed to stderr so a count
   is not mistaken for a seed."""
   s = str(s).strip()
-  if "," in s:
-    seeds = [int(v) for v in s.split(",") if v.strip()]
-  else:
-    n = int(s)
-    if n < 1:
-      raise ValueError(f"--seeds must be >= 1 or a comma list, got {s!r}")
-    seeds = list(range(n))
+  seeds = [int(v) for v in s.split(",") if v.strip()] if "," in s else list(range(int(s)))
   if not seeds or any(v < 0 for v in seeds):
-    raise ValueError(f"--seeds needs seeds >= 0, got {s!r}")
+    raise ValueError(f"--seeds needs a count >= 1 or a comma list of seeds >= 0, got {s!r}")
   print(f"[experiments] --seeds {s!r}: seeds {seeds} (a count N means 0..N-1; one seed k is 'k,')",
         file=sys.stderr, flush=True)
   return seeds

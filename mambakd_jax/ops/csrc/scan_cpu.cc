@@ -161,6 +161,8 @@ inline void PrepareStep(int64_t D, const float* __restrict delta_t, const float*
   for (int64_t di = 0; di < D; ++di) dtu[di] = dt[di] * u_t[di];
 }
 
+// kLanes channels as one vector (GCC / Clang vector extension; one AVX2 register), loaded and stored
+// through memcpy so no alignment is assumed.
 typedef float V8 __attribute__((vector_size(32)));
 constexpr int64_t kLanes = 8;
 
