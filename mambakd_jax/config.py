@@ -456,9 +456,11 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
     c.teacher.train_lr = 0.003
   c.run = ml_collections.ConfigDict()
   c.run.student_without_kd = True   # also train the student alone for the comparison table
-  # True: compile the student stages' steps on two threads beside the teacher's validation (train/precompile.py).
-  # Off by default: on a 2-core VM the parallel compiles each ran 2-3x slower and the run was no faster (README).
-  c.run.precompile = False
+  # Where the run's steps compile before training (pipeline.announce_compiles): "process" in a child process that
+  # writes the persistent cache, which this process then loads (a process that compiled runs its steps slower:
+  # pipeline.compile_in_child; without a cache, on GPU/TPU or with several processes it acts as "off");
+  # "threads" on two background threads beside the teacher's validation; "off" on the first call of each.
+  c.run.precompile = "process"
   c.model.pruning.width_3db = width_3db
   c.model.pruning.width_bb = width_bb
   c.model.pruning.width_dh = width_dh

@@ -515,6 +515,94 @@ def cached_eval(config, variables, val_ds, workdir: str, tag: str) -> Dict[str, 
   return m
 
 
+# ------------------------------------------------------------------------------------------ compiles
+
+PRECOMPILE_MODES = ("off", "threads", "process")
+
+
+def precompile_mode(config) -> str:
+  """config.run.precompile as one of PRECOMPILE_MODES (True / False: "threads" / "off")."""
+  v = config.run.get("precompile", "off")
+  if isinstance(v, bool):
+    return "threads" if v else "off"
+  if str(v) not in PRECOMPILE_MODES:
+    raise ValueError(f"config.run.precompile={v!r}: expected one of {PRECOMPILE_MODES}")
+  return str(v)
+
+
+def student_stages(config, t_cfg, t_vars, train_ds) -> Tuple[Optional[Stage], Stage]:
+  """(student alone or None, student + KD) of the run, built before they train."""
+  s_stage = detector_stage(config, train_ds, desc="student") if bool(config.run.student_without_kd) else None
+  return s_stage, distill_stage(config, t_cfg, t_vars, train_ds)
+
+
+def announce_compiles(pre: precompile.Precompiler, config, t_cfg, t_vars, s_stage: Optional[Stage],
+                      k_stage: Stage, train_ds, val_ds) -> None:
+  """Queues on `pre`, in the order the run needs them, the executables of `run`: the teacher's
+  validation forward, the student step, the student's forward, the teacher forward and KD step."""
+  batch0, val0 = first_batch(k_stage), first_eval_batch(val_ds)
+  pre.prepare(forward_fn(t_cfg), precompile.abstract(t_vars), val0)
+  s_fns = loop.detector_fns(config)
+  s_vars_abs = lambda: jax.eval_shape(s_fns.init, jax.random.PRNGKey(0), example_batch(train_ds))
+  if s_stage is not None:
+    s_stage.prepare(pre, batch0)
+  pre.prepare(forward_fn(config), s_vars_abs, val0)
+  k_stage.prepare(pre, batch0)
+
+
+CHILD_CONFIG = "precompile_config.pkl"
+
+
+def compile_in_child(config, workdir: str) -> bool:
+  """Compiles the run's executables (`announce_compiles`) in a child process that writes them to
+  the persistent compilation cache, so that this process only loads them. True when the child
+  finished; False (nothing done) without a CPU backend, a persistent cache or a single process, or
+  when the child failed (with a warning: the run then compiles in this process).
+
+  Why: XLA:CPU's compiles leave glibc's heap (one arena, never trimmed: `mambakd_jax.hostmem`) full of
+  free chunks, and every later step pays for it in malloc (`_int_malloc` 18 % of a student-h step's
+  samples in a process that compiled the step, 0.6 % in one that loaded it; the step 0.47-0.51 s vs
+  0.35-0.41 s, README "Compiles in a child process")."""
+  import pickle
+  import subprocess
+  cache_dir = jax.config.jax_compilation_cache_dir
+  if not cache_dir or jax.default_backend() != "cpu" or jax.process_count() != 1:
+    return False
+  path = os.path.join(workdir, CHILD_CONFIG)
+  with fileio.atomic_path(path) as tmp:
+    with open(tmp, "wb") as f:
+      pickle.dump(config, f)
+  env = dict(os.environ, MAMBAKD_XLA_CACHE=str(cache_dir))
+  code = "import sys; from mambakd_jax import pipeline; pipeline.child_compile(sys.argv[1], sys.argv[2])"
+  t = time.time()
+  _log("compiling the run's steps in a child process (this process then loads them from the cache)")
+  p = subprocess.run([sys.executable, "-c", code, path, workdir], env=env, stdout=sys.stderr, check=False)
+  if p.returncode != 0:
+    warnings.warn(f"the compile process exited with status {p.returncode}: compiling in this process instead")
+    return False
+  _log(f"child process compiled the run's steps in {time.time() - t:.0f}s")
+  return True
+
+
+def child_compile(config_path: str, workdir: str) -> None:
+  """The child of `compile_in_child`: builds the run's stages as `run` does and compiles them."""
+  import pickle
+  from mambakd_jax.compile_cache import enable_compilation_cache
+  enable_compilation_cache()
+  with open(config_path, "rb") as f:
+    config = pickle.load(f)
+  train_ds, val_ds = datasets(config, workdir)
+  teacher = teacher_stage(config, workdir, train_ds, val_ds)
+  s_stage, k_stage = student_stages(config, teacher.config, teacher.variables, train_ds)
+  pre = precompile.Precompiler(enabled=True, workers=2)
+  try:
+    announce_compiles(pre, config, teacher.config, teacher.variables, s_stage, k_stage, train_ds, val_ds)
+    pre.wait()
+  finally:
+    pre.close()
+  _log("compiled: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
+
+
 def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   """The whole pipeline; returns the results dict (also printed as a table and written to results.json)."""
   from mambakd_jax.eval.cpr import cpr
@@ -534,21 +622,16 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   if teacher.history is not None:
     histories[t_cfg.name] = teacher.history
 
-  # Both student stages are built now, so that with config.run.precompile their compiles run on two
-  # background threads (in the order they are needed) while the teacher is evaluated; training starts
-  # when they are done.
-  s_stage = detector_stage(config, train_ds, desc="student") if bool(config.run.student_without_kd) else None
-  k_stage = distill_stage(config, t_cfg, t_vars, train_ds)
-  pre = precompile.Precompiler(enabled=bool(config.run.get("precompile", False)), workers=2)
+  # Both student stages are built now, so that their compiles can be queued ahead (`announce_compiles`),
+  # in a child process (config.run.precompile "process") or on two threads ("threads").
+  s_stage, k_stage = student_stages(config, t_cfg, t_vars, train_ds)
+  mode = precompile_mode(config)
+  if mode == "process" and not compile_in_child(config, workdir):
+    mode = "off"
+  pre = precompile.Precompiler(enabled=mode != "off", workers=2)
   try:
-    if pre.enabled:
-      batch0, val0 = first_batch(k_stage), first_eval_batch(val_ds)
-      s_fns = loop.detector_fns(config)
-      s_vars_abs = lambda: jax.eval_shape(s_fns.init, jax.random.PRNGKey(0), example_batch(train_ds))
-      if s_stage is not None:
-        s_stage.prepare(pre, batch0)
-      pre.prepare(forward_fn(config), s_vars_abs, val0)
-      k_stage.prepare(pre, batch0)
+    if pre.enabled:   # "process": these load what the child compiled from the persistent cache
+      announce_compiles(pre, config, t_cfg, t_vars, s_stage, k_stage, train_ds, val_ds)
     rows["teacher"] = {"name": t_cfg.name, **cached_eval(t_cfg, t_vars, val_ds, teacher.dir, teacher.eval_tag)}
     pre.wait()
 
@@ -568,7 +651,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
   finally:
     pre.close()
   if pre.seconds:
-    _log("compiled ahead on background threads: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
+    _log(f"{'loaded' if mode == 'process' else 'compiled'} ahead on background threads: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
 
   _log("stage: batch-1 latency and parameters")
   lat_batch = first_eval_batch(val_ds)

@@ -67,6 +67,7 @@ def test_tiny_end_to_end_run(tmp_path):
   cmd = [sys.executable, "-m", "mambakd_jax.main", "--config", "configs/student_h.py:tiny", "--workdir", str(wd)]
   r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
   assert r.returncode == 0, r.stderr[-4000:]
+  assert "child process compiled the run's steps" in r.stderr   # config.run.precompile "process"
   out = _json_line(r.stdout)
   assert out["mode"] == "run"
   models = out["models"]

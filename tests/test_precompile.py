@@ -117,3 +117,31 @@ def test_two_workers_and_wait(compiles):
   assert sum(compiles.values()) == 3
   pre.close()
   precompile.Precompiler(enabled=False).wait()   # nothing queued: returns at once
+
+
+def test_precompile_mode_of_the_config():
+  """config.run.precompile: the modes by name, the older booleans, and one clear error otherwise."""
+  import ml_collections
+  from mambakd_jax import pipeline
+  from mambakd_jax.config import make_config
+  assert pipeline.precompile_mode(make_config("tiny", name="student_h")) == "process"   # the default
+  for value, mode in ((True, "threads"), (False, "off"), ("off", "off"), ("threads", "threads"),
+                      ("process", "process")):
+    assert pipeline.precompile_mode(ml_collections.ConfigDict({"run": {"precompile": value}})) == mode
+  with pytest.raises(ValueError, match="config.run.precompile"):
+    pipeline.precompile_mode(ml_collections.ConfigDict({"run": {"precompile": "gpu"}}))
+
+
+def test_compile_in_child_falls_back_when_the_child_fails(tmp_path, monkeypatch):
+  """A child that fails leaves the run to compile in its own process: False and a warning."""
+  import subprocess
+  from mambakd_jax import pipeline
+  from mambakd_jax.config import make_config
+  if not jax.config.jax_compilation_cache_dir:
+    pytest.skip("needs the persistent compilation cache (tests/conftest.py switches it on)")
+  calls = []
+  monkeypatch.setattr(subprocess, "run", lambda cmd, **kw: calls.append(cmd) or subprocess.CompletedProcess(cmd, 3))
+  with pytest.warns(UserWarning, match="status 3"):
+    assert pipeline.compile_in_child(make_config("tiny", name="student_h"), str(tmp_path)) is False
+  assert len(calls) == 1 and "child_compile" in calls[0][2]
+  assert (tmp_path / pipeline.CHILD_CONFIG).is_file()
