@@ -525,9 +525,10 @@ def precompile_mode(config) -> str:
   v = config.run.get("precompile", "off")
   if isinstance(v, bool):
     return "threads" if v else "off"
-  if str(v) not in PRECOMPILE_MODES:
+  mode = str(v)
+  if mode not in PRECOMPILE_MODES:
     raise ValueError(f"config.run.precompile={v!r}: expected one of {PRECOMPILE_MODES}")
-  return str(v)
+  return mode
 
 
 def student_stages(config, t_cfg, t_vars, train_ds) -> Tuple[Optional[Stage], Stage]:
@@ -561,8 +562,8 @@ def compile_in_child(config, workdir: str) -> bool:
 
   Why: XLA:CPU's compiles leave glibc's heap (one arena, never trimmed: `mambakd_jax.hostmem`) full of
   free chunks, and every later step pays for it in malloc (`_int_malloc` 18 % of a student-h step's
-  samples in a process that compiled the step, 0.6 % in one that loaded it; the step 0.47-0.51 s vs
-  0.35-0.41 s, README "Compiles in a child process")."""
+  samples in a process that compiled the step, 0.6 % in one that loaded it; the step 0.450 s vs
+  0.361 s, README "Compiles in a child process")."""
   import pickle
   import subprocess
   cache_dir = jax.config.jax_compilation_cache_dir
@@ -600,7 +601,13 @@ def child_compile(config_path: str, workdir: str) -> None:
     pre.wait()
   finally:
     pre.close()
-  _log("compiled: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
+  _log_seconds("compiled", pre)
+
+
+def _log_seconds(verb: str, pre: precompile.Precompiler) -> None:
+  """One log line with the thread time of each function `pre` compiled (or loaded)."""
+  if pre.seconds:
+    _log(f"{verb} ahead on background threads: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
 
 
 def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
@@ -650,8 +657,7 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> Dict[str, Any]:
     rows["student_kd"] = {"name": f"{config.name}+KD", **cached_eval(config, k_vars, val_ds, k_dir, "distill")}
   finally:
     pre.close()
-  if pre.seconds:
-    _log(f"{'loaded' if mode == 'process' else 'compiled'} ahead on background threads: " + ", ".join(f"{k} {v:.0f}s" for k, v in pre.seconds.items()))
+  _log_seconds("loaded" if mode == "process" else "compiled", pre)
 
   _log("stage: batch-1 latency and parameters")
   lat_batch = first_eval_batch(val_ds)
