@@ -3,10 +3,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import flax.linen as nn
 import pytest
 
 from mambakd_jax.config import make_config
-from mambakd_jax.models.backbone2d import BaseBEVResBackbone, BasicBlock
+from mambakd_jax.models.backbone2d import BaseBEVResBackbone, BasicBlock, PatchConv
 
 
 def _np_conv(x, k, stride, pad):
@@ -91,6 +92,28 @@ def test_transposed_deblock_places_each_cell_in_its_own_block():
   rows, cols = np.nonzero(diff)
   assert rows.min() % 2 == 0 and (rows.max() + 1) % 2 == 0
   assert cols.min() % 2 == 0 and (cols.max() + 1) % 2 == 0
+
+
+@pytest.mark.parametrize("size,stride,transpose,hw", [
+    (1, 1, False, (5, 7)), (1, 2, False, (5, 7)), (2, 2, False, (6, 8)), (2, 2, False, (7, 9)),
+    (3, 3, False, (7, 6)), (2, 2, True, (3, 5)), (1, 1, True, (4, 4))])
+def test_patch_conv_is_flax_conv(size, stride, transpose, hw):
+  # Same parameter tree and initial values as flax's conv; same output (up to float order).
+  x = jnp.asarray(np.random.default_rng(2).normal(size=(2, *hw, 6)), jnp.float32)
+  mine = PatchConv(5, size, stride, transpose=transpose)
+  if transpose:
+    ref = nn.ConvTranspose(5, (size, size), (stride, stride), padding="VALID", use_bias=False)
+  else:
+    ref = nn.Conv(5, (size, size), (stride, stride), padding="VALID", use_bias=False)
+  v_mine, v_ref = mine.init(jax.random.PRNGKey(3), x), ref.init(jax.random.PRNGKey(3), x)
+  assert jax.tree.structure(v_mine) == jax.tree.structure(v_ref)
+  np.testing.assert_array_equal(np.asarray(v_mine["params"]["kernel"]), np.asarray(v_ref["params"]["kernel"]))
+  v = {"params": {"kernel": jax.random.normal(jax.random.PRNGKey(4), v_ref["params"]["kernel"].shape)}}
+  got, want = np.asarray(mine.apply(v, x)), np.asarray(ref.apply(v, x))
+  assert got.shape == want.shape
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match="stride == size"):
+    PatchConv(5, 3, 2).init(jax.random.PRNGKey(0), x)
 
 
 def test_bad_config_raises():

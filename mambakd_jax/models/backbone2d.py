@@ -17,6 +17,49 @@ def _bn(train: bool, name: str) -> nn.BatchNorm:
   return nn.BatchNorm(use_running_average=not train, momentum=_BN_MOMENTUM, epsilon=_BN_EPS, name=name)
 
 
+class PatchConv(nn.Module):
+  """A bias-free k x k convolution whose windows do not overlap, as one matmul.
+
+  `stride == size` (k x k, VALID; k = 1 included) is `nn.Conv(features, (k, k), (k, k),
+  padding="VALID", use_bias=False)`; `stride > size == 1` is the strided 1x1 shortcut conv; with
+  `transpose` it is `nn.ConvTranspose(features, (k, k), (k, k), padding="VALID", use_bias=False)`
+  (stride == size). Same parameter ("kernel", (k, k, C_in, features), lecun-normal as flax's
+  convs) and the same math up to float summation order: the patches are a reshape, so the
+  product is a plain dot. XLA:CPU ran these convs at 29-110 GFLOP/s where its 3x3 convs and dots
+  reach ~300 (`benchmarks/inference.py`, the nuScenes-geometry teacher).
+  """
+
+  features: int
+  size: int = 1
+  stride: int = 1
+  transpose: bool = False
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    """x (B, H, W, C) -> (B, H', W', features)."""
+    k, s = int(self.size), int(self.stride)
+    if not (s == k or (k == 1 and s >= 1)) or (self.transpose and s != k):
+      raise ValueError(f"PatchConv needs stride == size (or a strided 1x1), got size {k}, stride {s}")
+    b, h, w, c = x.shape
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
+    if self.transpose:
+      # ConvTranspose (transpose_kernel=False) applies the spatially flipped kernel to each cell.
+      kk = jnp.flip(kernel, (0, 1)).transpose(2, 0, 1, 3).reshape(c, k * k * self.features)
+      y = jnp.dot(x.reshape(b * h * w, c), kk.astype(x.dtype))
+      return y.reshape(b, h, w, k, k, self.features).transpose(0, 1, 3, 2, 4, 5).reshape(
+          b, h * k, w * k, self.features)
+    if k == 1:
+      x = x[:, ::s, ::s]
+      hh, ww = x.shape[1], x.shape[2]
+      patches = x.reshape(b * hh * ww, c)
+    else:
+      hh, ww = h // k, w // k
+      x = x[:, :hh * k, :ww * k]
+      patches = x.reshape(b, hh, k, ww, k, c).transpose(0, 1, 3, 2, 4, 5).reshape(b * hh * ww, k * k * c)
+    y = jnp.dot(patches, kernel.reshape(k * k * c, self.features).astype(x.dtype))
+    return y.reshape(b, hh, ww, self.features)
+
+
 class BasicBlock(nn.Module):
   """ResNet basic block: conv3x3(stride) BN ReLU conv3x3 BN (+ identity or 1x1-conv/BN shortcut) ReLU."""
 
@@ -33,7 +76,7 @@ class BasicBlock(nn.Module):
     y = nn.Conv(self.features, (3, 3), (1, 1), padding=((1, 1), (1, 1)), use_bias=False, name="conv2")(y)
     y = _bn(train, "bn2")(y)
     if self.downsample:
-      idt = nn.Conv(self.features, (1, 1), s, padding="VALID", use_bias=False, name="down_conv")(x)
+      idt = PatchConv(self.features, 1, self.stride, name="down_conv")(x)
       idt = _bn(train, "down_bn")(idt)
     else:
       if x.shape[-1] != self.features or self.stride != 1:
@@ -48,7 +91,8 @@ class BaseBEVResBackbone(nn.Module):
 
   Level i: BasicBlock(F_i, stride S_i, downsample) then layer_nums[i] BasicBlock(F_i); levels run
   in sequence. Deblock i: stride u >= 1 -> ConvTranspose(kernel u, stride u); u < 1 -> Conv(kernel
-  1/u, stride 1/u); each without bias, then BN + ReLU. Output = concat of the deblocks.
+  1/u, stride 1/u) (both as `PatchConv`); each without bias, then BN + ReLU. Output = concat of the
+  deblocks.
   With the LION config (strides 1,2,2; upsample 0.5,1,2) (B, H, W, C) -> (B, H/2, W/2, sum(U)).
   """
 
@@ -98,10 +142,10 @@ class BaseBEVResBackbone(nn.Module):
       uf = self.num_upsample_filters[i]
       if u >= 1:
         k = int(round(u))
-        y = nn.ConvTranspose(uf, (k, k), (k, k), padding="VALID", use_bias=False, name=f"deblock{i}_conv")(x)
+        y = PatchConv(uf, k, k, transpose=True, name=f"deblock{i}_conv")(x)
       else:
         k = int(round(1.0 / u))
-        y = nn.Conv(uf, (k, k), (k, k), padding="VALID", use_bias=False, name=f"deblock{i}_conv")(x)
+        y = PatchConv(uf, k, k, name=f"deblock{i}_conv")(x)
       y = nn.relu(_bn(train, f"deblock{i}_bn")(y))
       ups.append(y)
     shapes = {tuple(u.shape[1:3]) for u in ups}
