@@ -106,7 +106,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.max_sweeps = 3
     d.max_points = 40_000
     d.max_voxels = 9_216          # measured: <= 8,225 voxels per augmented demo sample (2 epochs x 90)
-    d.capacity_buckets = [0.75, 1.0]  # 6,912 for batches whose largest sample has <= 3,456 voxels (2x headroom)
+    d.capacity_buckets = [0.75, 1.0]  # 6,912 for batches whose largest sample has <= 6,912 voxels
     d.max_boxes = 48
     d.augment.fade_epochs = 1
     d.augment.sample_groups = {k: 1 for k in d.augment.sample_groups}
@@ -140,7 +140,7 @@ def _data_config(scale: str) -> ml_collections.ConfigDict:
     d.voxel_size = [0.3, 0.3, 0.25]
     d.max_points = 40_000          # measured on the default world: <= 30k returns of 3 sensors per frame
     d.max_voxels = 12_000          # measured: <= 5.3k occupied voxels per frame (before augmentation)
-    d.capacity_buckets = [0.5, 1.0]  # 6,144 for frames of <= 3,072 voxels (2x headroom), else 12,000
+    d.capacity_buckets = [0.5, 1.0]  # 6,144 for frames of <= 6,144 voxels, else 12,000
     d.max_boxes = 64               # ~8 labelled objects per frame (paper: 7.8) + GT sampling
   if scale == "livox":
     # The demo's grid (128 x 128 x 16 cells of 0.4 x 0.4 x 0.25 m, the window shapes of the demo

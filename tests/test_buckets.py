@@ -23,9 +23,21 @@ def test_ladder_rungs_and_validation():
   assert buckets.rung_for(256, (256, 512), headroom=1.0) == 256
   assert buckets.rung_for(257, (256, 512), headroom=1.0) == 512
   assert buckets.rung_for(10_000, (256, 512), headroom=1.0) == 512
-  # Voxel rungs keep VOXEL_HEADROOM x the real count (diffusion grows a stage's voxel set).
-  assert buckets.VOXEL_HEADROOM >= 1.8
-  assert buckets.rung_for(128, (256, 512)) == 256 and buckets.rung_for(129, (256, 512)) == 512
+  assert buckets.rung_for(256, (256, 512)) == 256 and buckets.rung_for(257, (256, 512)) == 512
+  assert buckets.rung_for(128, (256, 512), headroom=2.0) == 256
+  assert buckets.rung_for(129, (256, 512), headroom=2.0) == 512
+
+
+def test_stage_rows_keep_headroom_for_diffusion():
+  # Each dow can grow the voxel set by DIFFUSION_GROWTH (4 copies of the top 20 %); stages are capped
+  # at VOXEL_HEADROOM x the rung, the measured growth over the real nuScenes frame being 2.41x.
+  assert buckets.DIFFUSION_GROWTH == pytest.approx(1 + 4 * 0.2)
+  assert buckets.VOXEL_HEADROOM >= 2.41
+  assert buckets.stage_rows(9216, 60000, 4) == (16640, 23040, 23040, 23040)
+  assert buckets.stage_rows(6912, 9216, 2) == (9216, 9216)      # capped at the top rung
+  assert buckets.stage_rows(9216, 9216, 4) == (9216,) * 4        # the top rung keeps its rows
+  assert buckets.stage_rows(300, 60000, 1) == (768,)             # rounded up to ROW_MULTIPLE
+  assert buckets.stage_rows(70000, 60000, 2) == (70000, 70000)   # never fewer rows than the input
 
 
 def _random_batch(rng, b=2, v=1024, p=4096, counts=(150, 350), pcounts=(900, 2500)):
@@ -49,7 +61,7 @@ def test_bucket_batch_keeps_every_real_row():
   batch = _random_batch(rng)
   vr, pr = buckets.ladder(1024, [0.25, 0.5, 0.75, 1.0]), buckets.ladder(4096, [0.25, 0.5, 0.75, 1.0])
   out = buckets.bucket_batch(batch, vr, pr)
-  # Largest sample: 350 voxels (x2 headroom: 700) -> rung 768; 2500 points -> rung 3072: index 2.
+  # Largest sample: 350 voxels -> rung 512; 2500 points -> rung 3072: one index, 2 (768 voxels).
   assert out["voxel_coords"].shape == (2, 768, 3) and out["voxel_mask"].shape == (2, 768)
   assert out["points"].shape == (2, 3072, 5) and out["point_voxel"].shape == (2, 3072)
   for k in ("voxel_mask", "point_mask"):
@@ -88,12 +100,12 @@ def test_frame_batch_uses_the_smallest_rung_that_holds_the_frame():
 
 def test_detector_same_outputs_on_bucketed_batch():
   """Padding rows are inert: the tiny teacher's eval forward (head outputs) and train-mode loss on
-  a batch cut to its bucket equal those on the same batch at full capacity."""
+  a batch cut to its bucket (its first block on the cut rows, the later stages on 2x as many, as
+  `buckets.stage_rows` gives) equal those on the same batch at full capacity in every stage."""
   from mambakd_jax.models.detector import build_detector, detector_loss, init_detector
   cfg = make_config("tiny", name="tiny")
-  # The rung keeps 2x headroom over the real voxels: voxel diffusion grows a stage's voxel set
-  # (up to 1.8x before z-merging), and a stage holds as many rows as its input.
-  cap = 2 * int(cfg.data.max_voxels)
+  cap = 4 * int(cfg.data.max_voxels)
+  cfg.data.max_voxels = cap
   clouds = [synthetic_frame(cfg, seed=s, num_points=1000) for s in (0, 1)]
   rng = np.random.default_rng(0)
   boxes = [np.concatenate([rng.uniform(-8, 8, (3, 2)), np.full((3, 1), -1.0), np.full((3, 3), 2.0),
@@ -102,8 +114,8 @@ def test_detector_same_outputs_on_bucketed_batch():
   full = make_point_batch(clouds, cfg, max_points=2048, max_voxels=cap, gt_boxes=boxes, gt_labels=labels)
   nv = int(full["voxel_mask"].sum(1).max())
   assert nv <= cap // 4, nv
-  cut = buckets.bucket_batch(full, buckets.ladder(cap, [0.5, 1.0]), buckets.ladder(2048, [0.5, 1.0]))
-  assert cut["voxel_mask"].shape[1] == cap // 2
+  cut = buckets.bucket_batch(full, buckets.ladder(cap, [0.25, 1.0]), buckets.ladder(4096, [0.25, 1.0]))  # 1,024 points
+  assert cut["voxel_mask"].shape[1] == cap // 4
   model = build_detector(cfg)
   variables = init_detector(cfg, jax.random.PRNGKey(0), full)
 
@@ -112,10 +124,16 @@ def test_detector_same_outputs_on_bucketed_batch():
     out = model.apply(variables, jb, train=False)
     train_out, _ = model.apply(variables, jb, train=True, mutable=["batch_stats"],
                                rngs={"dropout": jax.random.PRNGKey(1)})
-    return out.head, detector_loss(cfg, train_out, jb)[0], out.stats["dropped_voxels"]
+    rows = jnp.asarray([out.block_voxels[0].capacity, out.voxels.capacity])
+    return out.head, detector_loss(cfg, train_out, jb)[0], out.stats["dropped_voxels"], rows
 
-  head_full, loss_full, drop_full = jax.jit(run)(full)
-  head_cut, loss_cut, drop_cut = jax.jit(run)(cut)
+  head_full, loss_full, drop_full, rows_full = jax.jit(run)(full)
+  head_cut, loss_cut, drop_cut, rows_cut = jax.jit(run)(cut)
+  # Batch 2: the first block's rows and the later stages' rows.
+  stages = buckets.stage_rows(cap // 4, cap, int(cfg.model.backbone3d.num_blocks))
+  assert stages[-1] > cap // 4, stages
+  assert rows_full.tolist() == [2 * cap, 2 * cap]
+  assert rows_cut.tolist() == [2 * cap // 4, 2 * stages[-1]], (rows_cut, stages)
   assert int(drop_full) == 0 and int(drop_cut) == 0, (int(drop_full), int(drop_cut))
   np.testing.assert_allclose(float(loss_cut), float(loss_full), rtol=1e-4)
   for a, b in zip(jax.tree.leaves(head_full), jax.tree.leaves(head_cut)):

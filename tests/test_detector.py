@@ -73,7 +73,10 @@ def test_tiny_teacher_output_structure():
   q = int(c.model.head.num_proposals)
   assert out.head.heatmap.shape == (1, 32, 32, k)
   assert out.head.query_logits.shape == (1, q, k) and out.head.query_boxes.shape == (1, q, 10)
-  assert out.voxels.features.shape == (512, 16) and out.voxels.spatial_shape == (2, 64, 64)
+  # A batch below the config's max_voxels: the first block on its 512 rows, the dows write room for
+  # diffusion (1.8x, then at most 2.5x the rung).
+  assert out.block_voxels[0].features.shape == (512, 16) and out.block_voxels[1].features.shape == (1024, 16)
+  assert out.voxels.features.shape == (1280, 16) and out.voxels.spatial_shape == (2, 64, 64)
   assert len(out.block_voxels) == 2 and out.block_voxels[1].spatial_shape == (4, 64, 64)
   assert out.bev_in.shape == (1, 64, 64, 32) and out.bev.shape == (1, 32, 32, 48)
   assert loss.shape == () and "dropped_voxels" in metrics and "num_voxels" in metrics

@@ -47,7 +47,7 @@ WORKER = textwrap.dedent("""
     out, workdir, steps, die = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     pid, nproc = jax.process_index(), jax.process_count()
     N, V = %(n)d, 48
-    SIZES = [20 if i %% 4 == 0 else 14 for i in range(N)]   # real voxels (x2 headroom): rung 48 or 32
+    SIZES = [40 if i %% 4 == 0 else 14 for i in range(N)]   # real voxels: rung 48 or 32
 
     class Samples:
       # Per-index deterministic samples, cut to capacity buckets like data/pipeline.Dataset.

@@ -86,7 +86,7 @@ def test_shares_cut_to_the_agreed_rung_rebuild_the_global_batch(tmp_path):
   from mambakd_jax.train.loop import StepSampler
   cfg = make_config("tiny")
   cfg.data.capacity_buckets = [0.25, 0.5, 0.75, 1.0]
-  cfg.data.max_voxels = 4096    # rungs 1,024 ... 4,096: tiny samples (x2 headroom) need different ones
+  cfg.data.max_voxels = 2048    # rungs 512 ... 2,048: tiny samples (~900-1,500 voxels) need different ones
   cfg.data.max_points = 40000   # below it the clouds are not subsampled, so the point rung varies too
   ds = make_dataset(cfg, "train", True, workdir=str(tmp_path), progress=False)
   assert ds._ladders is not None

@@ -19,14 +19,32 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["ladder", "rung_for", "rung_index", "bucket_batch", "ladders_from_config", "ROW_MULTIPLE"]
+__all__ = ["ladder", "rung_for", "rung_index", "bucket_batch", "ladders_from_config", "stage_rows", "ROW_MULTIPLE",
+           "VOXEL_HEADROOM", "DIFFUSION_GROWTH"]
 
 ROW_MULTIPLE = 256  # rungs are multiples of this (keeps row counts friendly to groups and tiles)
-# A backbone stage holds as many voxel rows as its input, and voxel diffusion (4 copies of the top 20 %)
-# can grow a stage's set by up to 1.8x before z-merging: a voxel rung is picked for HEADROOM x the real
-# count. Measured: the real nuScenes frame's 7,783 voxels at rung 9,216 (1.18x) lost 2,536 voxels in
-# the backbone; 3,944 demo-geometry voxels at rung 6,912 (1.75x) lost none.
-VOXEL_HEADROOM = 2.0
+# A batch is cut to the smallest rung that holds its real voxels; the 3D backbone's first block runs on
+# those rows. Voxel diffusion (4 copies of the top 20 %) then grows the set at every dow, by up to
+# DIFFUSION_GROWTH before z-merging, so the dow after block i writes `stage_rows` = min(DIFFUSION_GROWTH
+# ** (i + 1), VOXEL_HEADROOM) x V rows per sample (capped at the top rung, as the one static capacity
+# was). Measured on the real nuScenes frame (7,783 voxels), the teacher with random weights: block
+# inputs 7,783 / 11,140 / 14,219 / 16,576 voxels and 18,753 after the last dow (2.41x); with every stage
+# at 9,216 rows (1.18x) student-h lost 2,536 voxels in the backbone.
+DIFFUSION_GROWTH = 1.8
+VOXEL_HEADROOM = 2.5
+
+
+def stage_rows(v: int, top: int, num_stages: int, headroom: float = VOXEL_HEADROOM,
+               multiple: int = ROW_MULTIPLE) -> Tuple[int, ...]:
+  """Voxel rows per sample written by each of the backbone's `num_stages` dows, for input rung `v`:
+  `min(top, ceil(min(DIFFUSION_GROWTH ** (i + 1), headroom) * v / multiple) * multiple)`, never fewer
+  than `v` (a batch at the top rung, or at one static capacity, keeps `v` rows in every stage)."""
+  v, top = int(v), int(top)
+  out = []
+  for i in range(int(num_stages)):
+    f = min(DIFFUSION_GROWTH ** (i + 1), float(headroom))
+    out.append(max(v, min(top, math.ceil(f * v / multiple) * multiple)))
+  return tuple(out)
 
 
 def ladder(max_capacity: int, fractions: Sequence[float], multiple: int = ROW_MULTIPLE) -> Tuple[int, ...]:
@@ -45,7 +63,7 @@ def ladder(max_capacity: int, fractions: Sequence[float], multiple: int = ROW_MU
   return tuple(sorted(rungs))
 
 
-def rung_for(n: int, rungs: Sequence[int], headroom: float = VOXEL_HEADROOM) -> int:
+def rung_for(n: int, rungs: Sequence[int], headroom: float = 1.0) -> int:
   """The smallest rung >= headroom * n (the top rung when that exceeds every rung)."""
   return int(rungs[rung_index(n, rungs, headroom)])
 
@@ -68,7 +86,7 @@ def _used_rows(mask: np.ndarray) -> int:
   return int(any_row[-1]) + 1 if any_row.size else 0
 
 
-def rung_index(n: int, rungs: Sequence[int], headroom: float = VOXEL_HEADROOM) -> int:
+def rung_index(n: int, rungs: Sequence[int], headroom: float = 1.0) -> int:
   """Index of the smallest rung >= headroom * n (the top rung when that exceeds every rung)."""
   need = math.ceil(float(headroom) * int(n))
   for i, r in enumerate(rungs):
@@ -79,8 +97,9 @@ def rung_index(n: int, rungs: Sequence[int], headroom: float = VOXEL_HEADROOM) -
 
 def bucket_batch(batch: Dict[str, np.ndarray], voxel_rungs: Sequence[int],
                  point_rungs: Optional[Sequence[int]] = None) -> Dict[str, np.ndarray]:
-  """A batch (data/batch.py) cut to the rung that holds its largest sample (voxels with
-  VOXEL_HEADROOM): V and P shrink, every real voxel and point is kept, the rest is unchanged.
+  """A batch (data/batch.py) cut to the rung that holds its largest sample (the backbone adds the
+  voxel headroom itself, see `stage_rows`): V and P shrink, every real voxel and point is kept, the
+  rest is unchanged.
 
   V and P move together (one rung index, the larger of the two needed), so a ladder of k rungs
   gives at most k shapes. An axis already shorter than its rung is left as it is."""
@@ -90,7 +109,7 @@ def bucket_batch(batch: Dict[str, np.ndarray], voxel_rungs: Sequence[int],
   if point_rungs is not None:
     if len(point_rungs) != len(voxel_rungs):
       raise ValueError(f"bucket_batch: {len(voxel_rungs)} voxel rungs but {len(point_rungs)} point rungs")
-    i = max(i, rung_index(_used_rows(np.asarray(batch["point_mask"])), point_rungs, headroom=1.0))
+    i = max(i, rung_index(_used_rows(np.asarray(batch["point_mask"])), point_rungs))
   v = int(voxel_rungs[i])
   if v < int(np.shape(batch["voxel_coords"])[1]):
     pv = np.asarray(batch["point_voxel"])

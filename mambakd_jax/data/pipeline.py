@@ -313,7 +313,7 @@ class Dataset:
           it = self.get_item(i, 0, augment=False)
           nv = max(nv, int(np.count_nonzero(it["voxel_mask"])))
           np_ = max(np_, int(np.flatnonzero(it["point_mask"])[-1]) + 1 if it["point_mask"].any() else 0)
-        k = max(buckets.rung_index(nv, vr), buckets.rung_index(np_, pr, headroom=1.0))
+        k = max(buckets.rung_index(nv, vr), buckets.rung_index(np_, pr))
         self._split_rungs = ((vr[k],), (pr[k],))
       return self._split_rungs
 

@@ -15,11 +15,13 @@ Paper §III-B / Fig. 2; LION layers and blocks as in happinesslz/LION `pcdet/mod
 * `MambaBackbone3D`: per block (MBB, or a bare LIONBlock for type "lion") then LION's `dow`
   (PatchMerging3D along z with voxel diffusion), then one LIONLayer (`linear_out`).
 
-Static capacities: every backbone stage keeps the input capacity N (merging never creates more
-parents than children, so only diffusion + z-merging can overflow it). Inside a LIONBlock, level l
-(after l merges with stride (2,2,2)) has capacity ceil(N * coarse_capacity ** l), default
-coarse_capacity = 0.5 (N, N/2, N/4 for depth 2). Real voxels that lose their parent slot are
-counted: every module returns a `dropped` int32 count, and `MambaBackbone3D(...,
+Static capacities: the first block runs on the input's N rows; the dow after block i writes S_i
+rows (`MambaBackbone3D(..., stage_capacities=(S_0, ...))`, default N each; the detector passes
+`data.buckets.stage_rows`: room for voxel diffusion, which grows the set at every dow, so only
+diffusion + z-merging can overflow them, merging alone never creates more parents than children).
+Inside a LIONBlock of input capacity N, level l (after l merges with stride (2,2,2)) has capacity
+ceil(N * coarse_capacity ** l), default coarse_capacity = 0.5 (N, N/2, N/4 for depth 2). Real
+voxels that lose their parent slot are counted: every module returns a `dropped` int32 count, and `MambaBackbone3D(...,
 return_stats=True)` reports the total, so drops are never silent.
 """
 
@@ -338,15 +340,18 @@ class MambaBackbone3D(nn.Module):
 
   Attributes:
     cfg: config.model.backbone3d (type "multi_branch" or "lion").
-  __call__(voxels (N, C_in), train, return_stats=False) -> (final SparseVoxels (N, C) on the
-  grid (Z / prod(dow z strides), Y, X), tuple of block outputs (each block's output before its
-  dow)), plus a stats dict {"dropped_voxels": () int32} when return_stats.
+  __call__(voxels (N, C_in), train, return_stats=False, stage_capacities=None) -> (final
+  SparseVoxels on the grid (Z / prod(dow z strides), Y, X), tuple of block outputs (each block's
+  output before its dow)), plus a stats dict {"dropped_voxels": () int32} when return_stats.
+  `stage_capacities`: rows the dow after each block writes (None: N each), so the first block costs
+  what its real voxels need and the later ones keep room for the voxels diffusion adds.
   """
 
   cfg: object
 
   @nn.compact
-  def __call__(self, voxels: SparseVoxels, train: bool, return_stats: bool = False):
+  def __call__(self, voxels: SparseVoxels, train: bool, return_stats: bool = False,
+               stage_capacities: Optional[Sequence[int]] = None):
     b = self.cfg
     kind = str(b.type)
     if kind not in ("multi_branch", "lion"):
@@ -361,6 +366,9 @@ class MambaBackbone3D(nn.Module):
     mk = _mamba_kwargs(b)
     ratio = float(b.coarse_capacity)
     x = voxels
+    stages = [x.capacity] * n_blocks if stage_capacities is None else [int(c) for c in stage_capacities]
+    if len(stages) != n_blocks:
+      raise ValueError(f"stage_capacities has {len(stages)} entries, expected num_blocks={n_blocks}")
     if x.num_channels != dim:
       x = x.with_features(nn.Dense(dim, name="input_proj")(x.features))
     dropped = jnp.zeros((), jnp.int32)
@@ -378,7 +386,7 @@ class MambaBackbone3D(nn.Module):
       dropped = dropped + d
       outs.append(x)
       parent, c2p = PatchMerging3D(dim, (1, 1, int(dow_z[i])), diffusion=bool(b.diffusion),
-                                   diff_scale=float(b.diff_scale), out_capacity=x.capacity,
+                                   diff_scale=float(b.diff_scale), out_capacity=stages[i],
                                    name=f"dow{i}")(x, neighbors=nbr)
       dropped = dropped + count_dropped(x.mask, c2p)
       x = parent

@@ -20,6 +20,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mambakd_jax.data.buckets import stage_rows
 from mambakd_jax.models.backbone2d import BaseBEVResBackbone
 from mambakd_jax.models.backbone3d import MambaBackbone3D
 from mambakd_jax.models.heads import build_head
@@ -88,7 +89,14 @@ class Detector(nn.Module):
     voxels = self.vfe(jnp.asarray(batch["points"], jnp.float32), jnp.asarray(batch["point_mask"], bool),
                       jnp.asarray(batch["point_voxel"], jnp.int32), jnp.asarray(batch["voxel_coords"], jnp.int32),
                       jnp.asarray(batch["voxel_mask"], bool), train)
-    final, blocks, stats = self.backbone3d(voxels, train, return_stats=True)
+    if isinstance(self.backbone3d, MambaBackbone3D):
+      # The first block runs on the batch's own rung; later stages keep room for voxel diffusion.
+      b, v = batch["voxel_coords"].shape[:2]
+      rows = stage_rows(v, max(v, int(self.config.data.max_voxels)), int(self.config.model.backbone3d.num_blocks))
+      final, blocks, stats = self.backbone3d(voxels, train, return_stats=True,
+                                             stage_capacities=tuple(b * r for r in rows))
+    else:
+      final, blocks, stats = self.backbone3d(voxels, train, return_stats=True)
     bev_in = height_compress(final)
     bev = self.backbone2d(bev_in, train)
     head_out = self.head(bev, train)
