@@ -190,3 +190,21 @@ def test_packed_key_falls_back_when_it_would_overflow():
   ref = lexi_reference(coords, mask, shape, (8, 8, 8), "x", False)
   perm = np.asarray(window.window_sort_order(coords, mask, shape, (8, 8, 8), "x", False, 2))
   assert list(perm[:3]) == ref and perm[3] == 3
+
+
+def test_default_num_groups_is_the_tight_bound():
+  """floor((N - B) / G) + B groups hold every split of N rows over B samples, and a split reaches
+  it, so no smaller static count would do."""
+  rng = np.random.default_rng(0)
+  for _ in range(2000):
+    b, g = int(rng.integers(1, 5)), int(rng.integers(1, 9))
+    n = int(rng.integers(1, 40))
+    counts = rng.multinomial(int(rng.integers(0, n + 1)), np.ones(b) / b)
+    need = int(sum(-(-int(c) // g) for c in counts))
+    assert need <= window.default_num_groups(n, g, b) <= -(-n // g) + b, (n, g, b, counts)
+    worst = [1] * (b - 1) + [n - b + 1] if n >= b else [1] * n
+    assert sum(-(-c // g) for c in worst) == window.default_num_groups(n, g, b), (n, g, b)
+  # The worst case: B - 1 samples with one row each, the rest in the last sample.
+  n, g, b = 10, 4, 3
+  worst = [1, 1, n - 2]
+  assert sum(-(-c // g) for c in worst) == window.default_num_groups(n, g, b) == 4

@@ -105,8 +105,13 @@ class GroupLayout(NamedTuple):
 
 
 def default_num_groups(num_rows: int, group_size: int, batch_size: int) -> int:
-  """A static group count that always suffices: ceil(N / G) + B."""
-  return -(-num_rows // group_size) + batch_size
+  """The smallest static group count that always suffices: floor((N - B) / G) + B (N when N < B).
+
+  Sample b needs ceil(c_b / G) groups, with sum_b c_b <= N: the most groups come from B - 1 samples
+  of one row and the rest in one sample. Every group past the used ones still costs its rows in the
+  dense layers, so there is no spare one."""
+  n, g, b = int(num_rows), int(group_size), int(batch_size)
+  return max(1, n if n < b else (n - b) // g + b)
 
 
 def make_groups(coords: jax.Array, mask: jax.Array, perm: jax.Array, batch_size: int, group_size: int,
