@@ -100,11 +100,11 @@ def test_frame_batch_uses_the_smallest_rung_that_holds_the_frame():
 
 def test_detector_same_outputs_on_bucketed_batch():
   """Padding rows are inert: the tiny teacher's eval forward (head outputs) and train-mode loss on
-  a batch cut to its bucket (its first block on the cut rows, the later stages on 2x as many, as
+  a batch cut to its bucket (its first block on the cut rows, the later stages on the rows
   `buckets.stage_rows` gives) equal those on the same batch at full capacity in every stage."""
   from mambakd_jax.models.detector import build_detector, detector_loss, init_detector
   cfg = make_config("tiny", name="tiny")
-  cap = 4 * int(cfg.data.max_voxels)
+  cap = 2 * int(cfg.data.max_voxels)
   cfg.data.max_voxels = cap
   clouds = [synthetic_frame(cfg, seed=s, num_points=1000) for s in (0, 1)]
   rng = np.random.default_rng(0)
@@ -113,9 +113,9 @@ def test_detector_same_outputs_on_bucketed_batch():
   labels = [np.zeros(3, np.int32) for _ in clouds]
   full = make_point_batch(clouds, cfg, max_points=2048, max_voxels=cap, gt_boxes=boxes, gt_labels=labels)
   nv = int(full["voxel_mask"].sum(1).max())
-  assert nv <= cap // 4, nv
-  cut = buckets.bucket_batch(full, buckets.ladder(cap, [0.25, 1.0]), buckets.ladder(4096, [0.25, 1.0]))  # 1,024 points
-  assert cut["voxel_mask"].shape[1] == cap // 4
+  assert nv <= cap // 2, nv
+  cut = buckets.bucket_batch(full, buckets.ladder(cap, [0.5, 1.0]), buckets.ladder(4096, [0.5, 1.0]))
+  assert cut["voxel_mask"].shape[1] == cap // 2
   model = build_detector(cfg)
   variables = init_detector(cfg, jax.random.PRNGKey(0), full)
 
@@ -130,10 +130,10 @@ def test_detector_same_outputs_on_bucketed_batch():
   head_full, loss_full, drop_full, rows_full = jax.jit(run)(full)
   head_cut, loss_cut, drop_cut, rows_cut = jax.jit(run)(cut)
   # Batch 2: the first block's rows and the later stages' rows.
-  stages = buckets.stage_rows(cap // 4, cap, int(cfg.model.backbone3d.num_blocks))
-  assert stages[-1] > cap // 4, stages
+  stages = buckets.stage_rows(cap // 2, cap, int(cfg.model.backbone3d.num_blocks))
+  assert stages[-1] > cap // 2, stages
   assert rows_full.tolist() == [2 * cap, 2 * cap]
-  assert rows_cut.tolist() == [2 * cap // 4, 2 * stages[-1]], (rows_cut, stages)
+  assert rows_cut.tolist() == [2 * cap // 2, 2 * stages[-1]], (rows_cut, stages)
   assert int(drop_full) == 0 and int(drop_cut) == 0, (int(drop_full), int(drop_cut))
   np.testing.assert_allclose(float(loss_cut), float(loss_full), rtol=1e-4)
   for a, b in zip(jax.tree.leaves(head_full), jax.tree.leaves(head_cut)):
