@@ -17,11 +17,11 @@ Paper §III-B / Fig. 2; LION layers and blocks as in happinesslz/LION `pcdet/mod
 
 Static capacities: the first block runs on the input's N rows; the dow after block i writes S_i
 rows (`MambaBackbone3D(..., stage_capacities=(S_0, ...))`, default N each; the detector passes
-`data.buckets.stage_rows`: room for voxel diffusion, which grows the set at every dow, so only
-diffusion + z-merging can overflow them, merging alone never creates more parents than children).
-Inside a LIONBlock of input capacity N, level l (after l merges with stride (2,2,2)) has capacity
-ceil(N * coarse_capacity ** l), default coarse_capacity = 0.5 (N, N/2, N/4 for depth 2). Real
-voxels that lose their parent slot are counted: every module returns a `dropped` int32 count, and `MambaBackbone3D(...,
+`data.buckets.stage_rows`, room for the voxels diffusion adds at every dow; merging alone never
+creates more parents than children). Inside a LIONBlock of input capacity N, level l (after l
+merges with stride (2,2,2)) has capacity ceil(N * coarse_capacity ** l), default
+coarse_capacity = 0.5 (N, N/2, N/4 for depth 2). Real voxels that lose their parent slot are
+counted: every module returns a `dropped` int32 count, and `MambaBackbone3D(...,
 return_stats=True)` reports the total, so drops are never silent.
 """
 
