@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from mambakd_jax.ops import window as win
+from mambakd_jax.ops.linear import dense_dot_general
 from mambakd_jax.ops.voxels import SparseVoxels
 
 PROJECTORS = ("mamba", "transformer", "mlp", "conv1x1")
@@ -37,7 +38,7 @@ class Conv1x1Projector(nn.Module):
 
   @nn.compact
   def __call__(self, voxels: SparseVoxels, train: bool = False) -> SparseVoxels:
-    return voxels.with_features(nn.Dense(self.out_dim, name="proj")(voxels.features))
+    return voxels.with_features(nn.Dense(self.out_dim, dot_general=dense_dot_general, name="proj")(voxels.features))
 
 
 class MLPProjector(nn.Module):
@@ -48,9 +49,9 @@ class MLPProjector(nn.Module):
   @nn.compact
   def __call__(self, voxels: SparseVoxels, train: bool = False) -> SparseVoxels:
     h = self.hidden_dim or self.out_dim
-    x = nn.relu(nn.Dense(h, name="fc0")(voxels.features))
-    x = nn.relu(nn.Dense(h, name="fc1")(x))
-    return voxels.with_features(nn.Dense(self.out_dim, name="fc2")(x))
+    x = nn.relu(nn.Dense(h, dot_general=dense_dot_general, name="fc0")(voxels.features))
+    x = nn.relu(nn.Dense(h, dot_general=dense_dot_general, name="fc1")(x))
+    return voxels.with_features(nn.Dense(self.out_dim, dot_general=dense_dot_general, name="fc2")(x))
 
 
 class _EncoderBlock(nn.Module):
@@ -65,8 +66,8 @@ class _EncoderBlock(nn.Module):
     a = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, qkv_features=c, out_features=c,
                                         name="attn")(x, x, mask=attn_mask)
     x = nn.LayerNorm(name="norm1")(x + a)
-    f = nn.Dense(self.ffn_dim, name="ffn0")(x)
-    f = nn.Dense(c, name="ffn1")(nn.relu(f))
+    f = nn.Dense(self.ffn_dim, dot_general=dense_dot_general, name="ffn0")(x)
+    f = nn.Dense(c, dot_general=dense_dot_general, name="ffn1")(nn.relu(f))
     x = nn.LayerNorm(name="norm2")(x + f)
     return jnp.where(mask[..., None], x, 0)
 
@@ -83,10 +84,10 @@ class TransformerProjector(nn.Module):
   def __call__(self, voxels: SparseVoxels, train: bool = False) -> SparseVoxels:
     h = self.hidden_dim or self.out_dim
     heads = self.num_heads if h % self.num_heads == 0 else 1
-    x = nn.Dense(h, name="in_proj")(voxels.features)
+    x = nn.Dense(h, dot_general=dense_dot_general, name="in_proj")(voxels.features)
     block = _EncoderBlock(num_heads=heads, ffn_dim=2 * h, name="block")
     x = _grouped(voxels, x, self.window_shape, self.group_size, block)
-    return voxels.with_features(nn.Dense(self.out_dim, name="out_proj")(x))
+    return voxels.with_features(nn.Dense(self.out_dim, dot_general=dense_dot_general, name="out_proj")(x))
 
 
 class MambaProjector(nn.Module):
@@ -104,12 +105,12 @@ class MambaProjector(nn.Module):
   def __call__(self, voxels: SparseVoxels, train: bool = False) -> SparseVoxels:
     from mambakd_jax.models.mamba import MambaBlock
     h = self.hidden_dim or self.out_dim
-    x = nn.Dense(h, name="in_proj")(voxels.features)
+    x = nn.Dense(h, dot_general=dense_dot_general, name="in_proj")(voxels.features)
     block = MambaBlock(d_model=h, d_state=self.d_state, d_conv=self.d_conv, expand=self.expand,
                        drop_path=0.0, scan_method=self.scan_method, name="mamba")
     x = _grouped(voxels, x, self.window_shape, self.group_size,
                  lambda g, m: block(g, m, deterministic=not train))
-    return voxels.with_features(nn.Dense(self.out_dim, name="out_proj")(x))
+    return voxels.with_features(nn.Dense(self.out_dim, dot_general=dense_dot_general, name="out_proj")(x))
 
 
 def make_projector(kind: str, out_dim: int, model_config=None, feature_source: str = "final") -> nn.Module:

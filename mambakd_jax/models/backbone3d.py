@@ -36,6 +36,7 @@ import jax.numpy as jnp
 
 from mambakd_jax.models.mamba import MambaBlock
 from mambakd_jax.ops import window as win_ops
+from mambakd_jax.ops.linear import dense_dot_general
 from mambakd_jax.ops.merge import PatchExpanding3D, PatchMerging3D
 from mambakd_jax.ops.sparse import neighbor_table, subm_conv3d
 from mambakd_jax.ops.voxels import SparseVoxels
@@ -166,10 +167,10 @@ class PositionEmbeddingLearned(nn.Module):
       pos.append((c[:, 1] - z_ / 2) / z_ * 2 * _PI)
     p = jnp.stack(pos, axis=-1)
     m = voxels.mask[:, None]
-    h = nn.Dense(self.dim, name="fc1")(p)
+    h = nn.Dense(self.dim, dot_general=dense_dot_general, name="fc1")(p)
     h = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name="bn")(h, mask=m)
     h = jax.nn.relu(h)
-    h = nn.Dense(self.dim, name="fc2")(h)
+    h = nn.Dense(self.dim, dot_general=dense_dot_general, name="fc2")(h)
     return jnp.where(m, h, 0)
 
 
@@ -324,7 +325,7 @@ class MultiBranchBlock(nn.Module):
     if self.fusion == "sum":
       fused = sum(outs[1:], outs[0])
     else:
-      fused = nn.Dense(self.dim, name="fuse")(jnp.concatenate(outs, axis=-1))
+      fused = nn.Dense(self.dim, dot_general=dense_dot_general, name="fuse")(jnp.concatenate(outs, axis=-1))
     return voxels.with_features(voxels.features + fused), dropped
 
 
@@ -370,7 +371,7 @@ class MambaBackbone3D(nn.Module):
     if len(stages) != n_blocks:
       raise ValueError(f"stage_capacities has {len(stages)} entries, expected num_blocks={n_blocks}")
     if x.num_channels != dim:
-      x = x.with_features(nn.Dense(dim, name="input_proj")(x.features))
+      x = x.with_features(nn.Dense(dim, dot_general=dense_dot_general, name="input_proj")(x.features))
     dropped = jnp.zeros((), jnp.int32)
     outs = []
     for i in range(n_blocks):

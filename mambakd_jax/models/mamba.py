@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mambakd_jax.ops.linear import dense_dot_general
 from mambakd_jax.ops.scan import resolve_method, selective_scan
 
 Array = jax.Array
@@ -204,7 +205,7 @@ class MambaBlock(nn.Module):
     u = DepthwiseConv1D(d_inner, self.d_conv, anti_causal=backward, silu=True,
                         native=resolve_method(self.scan_method) == "native", name=f"conv1d{suffix}")(x_in)
     x_dbl = nn.Dense(dt_rank + 2 * self.d_state, use_bias=False, kernel_init=torch_linear_init(),
-                     name=f"x_proj{suffix}")(u)
+                     dot_general=dense_dot_general, name=f"x_proj{suffix}")(u)
     dt_low = x_dbl[..., :dt_rank]
     b_mat = x_dbl[..., dt_rank:dt_rank + self.d_state]
     c_mat = x_dbl[..., dt_rank + self.d_state:]
@@ -214,7 +215,7 @@ class MambaBlock(nn.Module):
       k_init = _uniform(dt_rank ** -0.5)
       b_init = dt_bias_init(self.dt_min, self.dt_max, self.dt_init_floor)
     delta = nn.Dense(d_inner, use_bias=True, kernel_init=k_init, bias_init=b_init,
-                     name=f"dt_proj{suffix}")(dt_low)
+                     dot_general=dense_dot_general, name=f"dt_proj{suffix}")(dt_low)
     a_name = "A_b_log" if backward else "A_log"
     d_name = "D_b" if backward else "D"
     a_log = self.param(a_name, a_log_init(d_inner, self.d_state), (d_inner, self.d_state))
@@ -272,13 +273,13 @@ class MambaBlock(nn.Module):
     else:
       dest, pmask, xp = None, None, x
     xz = nn.Dense(2 * d_inner, use_bias=False, kernel_init=torch_linear_init(),
-                  name="in_proj")(xp)
+                  dot_general=dense_dot_general, name="in_proj")(xp)
     x_in, z = xz[..., :d_inner], xz[..., d_inner:]
     if pmask is not None:
       x_in = jnp.where(pmask[..., None], x_in, jnp.zeros((), x_in.dtype))
     y = self._bidirectional_scan(x_in, z, pmask)
     out = nn.Dense(self.d_model, use_bias=False, kernel_init=torch_linear_init(),
-                   name="out_proj")(y)
+                   dot_general=dense_dot_general, name="out_proj")(y)
     out = nn.LayerNorm(epsilon=self.norm_epsilon, name="norm")(out)
     out = DropPath(self.drop_path, name="drop_path")(out, deterministic)
     out = xp + out

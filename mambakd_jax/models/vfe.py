@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from mambakd_jax.ops.grid import spatial_shape as _spatial_shape
+from mambakd_jax.ops.linear import dense_dot_general
 from mambakd_jax.ops.voxels import SparseVoxels
 
 
@@ -85,7 +86,8 @@ class DynamicVoxelVFE(nn.Module):
     feat = jnp.where(vflat[:, None], feat, 0)
 
     init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")  # torch Linear default
-    h = nn.Dense(self.num_filters[0] // 2, use_bias=False, kernel_init=init, name="pfn1_linear")(feat)
+    h = nn.Dense(self.num_filters[0] // 2, use_bias=False, kernel_init=init, dot_general=dense_dot_general,
+                 name="pfn1_linear")(feat)
     h = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, epsilon=self.bn_eps,
                      name="pfn1_norm")(h, mask=vflat[:, None])
     h = jax.nn.relu(h)
@@ -93,7 +95,8 @@ class DynamicVoxelVFE(nn.Module):
     hmax = _segment_max0(h, seg, nv)
     h = jnp.concatenate([h, hmax[segc]], axis=-1)
     h = jnp.where(vflat[:, None], h, 0)
-    h = nn.Dense(self.num_filters[1], use_bias=False, kernel_init=init, name="pfn2_linear")(h)
+    h = nn.Dense(self.num_filters[1], use_bias=False, kernel_init=init, dot_general=dense_dot_general,
+                 name="pfn2_linear")(h)
     h = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, epsilon=self.bn_eps,
                      name="pfn2_norm")(h, mask=vflat[:, None])
     h = jax.nn.relu(h)
