@@ -45,3 +45,15 @@ def test_dense_dot_general_rejects_other_contractions():
     linear.dense_dot_general(a, b, (((0,), (0,)), ((), ())))
   with pytest.raises(ValueError, match="dense: x"):
     linear.dense(jnp.ones((4, 3)), jnp.ones((2, 5)))
+
+
+def test_autodiff_vjp_traces_plain_dot_general_and_resets():
+  x, k = jnp.ones((5, 3)), jnp.ones((3, 2))
+  with linear.autodiff_vjp():
+    jaxpr = str(jax.make_jaxpr(lambda a, b: linear.dense_dot_general(a, b, (((1,), (0,)), ((), ()))))(x, k))
+  assert "custom_vjp" not in jaxpr and "dot_general" in jaxpr
+  with pytest.raises(RuntimeError):
+    with linear.autodiff_vjp():
+      raise RuntimeError("inside")
+  jaxpr = str(jax.make_jaxpr(lambda a, b: linear.dense_dot_general(a, b, (((1,), (0,)), ((), ()))))(x, k))
+  assert "custom_vjp" in jaxpr

@@ -1,14 +1,16 @@
 """A dense layer's matmul with a hand-written VJP that keeps XLA:CPU's weight gradient cheap.
 
-`dense(x, kernel)` = `x @ kernel` over the last axis of x. Autodiff's weight gradient,
-`x^T g` contracted over every leading axis, is lowered by XLA:CPU as a transposing copy of the
-cotangent g followed by an Eigen dot over ~1e4-1e5 rows; here the rows are flattened and the
-gradient is `dot_general` contracting axis 0 of both operands, which XLA lowers without the copy
-(in the demo Mamba block, fwd + bwd: the dots and copies 22 -> 5 ms of ~150 ms, `benchmarks/`).
+`dense(x, kernel)` = `x @ kernel` over the last axis of x. Inside the Mamba block's gradient
+(seen in the compiled HLO), XLA:CPU lowers autodiff's weight gradient `x^T g` as a transposing
+copy of the cotangent g followed by an Eigen dot over the ~1e4-1e5 rows; here the rows are
+flattened and the gradient is one `dot_general` contracting axis 0 of both operands, which XLA
+lowers without the copy (`benchmarks/dense.py` times the demo train steps both ways).
 Same math as autodiff up to float summation order.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +35,19 @@ def _dense2d_bwd(res, g):
 
 _dense2d.defvjp(_dense2d_fwd, _dense2d_bwd)
 
+_AUTODIFF = [False]
+
+
+@contextlib.contextmanager
+def autodiff_vjp():
+  """Functions traced inside use plain `lax.dot_general` (autodiff's VJP, the code before this
+  module): for side-by-side benchmarks (`benchmarks/dense.py`)."""
+  _AUTODIFF[0] = True
+  try:
+    yield
+  finally:
+    _AUTODIFF[0] = False
+
 
 def dense(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """x (..., C_in) @ kernel (C_in, C_out) -> (..., C_out)."""
@@ -53,4 +68,6 @@ def dense_dot_general(lhs: jax.Array, rhs: jax.Array, dimension_numbers, precisi
     raise ValueError(f"dense_dot_general handles flax Dense's contraction only, got {dimension_numbers}")
   if precision is not None or preferred_element_type is not None:
     raise ValueError("dense_dot_general: precision / preferred_element_type are not supported")
+  if _AUTODIFF[0]:
+    return lax.dot_general(lhs, rhs, dimension_numbers)
   return dense(lhs, rhs)
