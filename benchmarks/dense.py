@@ -15,6 +15,7 @@ re-executes itself with them).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -43,10 +44,7 @@ def train_step_ab(step: str, scale: str, rounds: int, repeats: int, workdir: str
     # a new function per version: jit's trace cache does not see autodiff_vjp()
     fn = jax.jit(train_step.make_step(fns, loop.lr_schedule(cfg.train, 1000)))
     t = time.perf_counter()
-    if name == "autodiff":
-      with linear.autodiff_vjp():
-        lowered = fn.lower(state, jb)
-    else:
+    with linear.autodiff_vjp() if name == "autodiff" else contextlib.nullcontext():
       lowered = fn.lower(state, jb)
     compiled[name] = lowered.compile()
     compile_s[name] = time.perf_counter() - t
