@@ -40,7 +40,7 @@ from mambakd_jax.bench import host
 __all__ = ["available", "unavailable_reason", "core_fwd", "core_bwd", "conv1d_silu", "argsort_s32", "library_path"]
 
 _SRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc", "scan_cpu.cc")
-_FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=256", "-fno-math-errno", "-fno-trapping-math",
+_FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-fno-trapping-math",
           "-std=c++17", "-shared",
           "-fPIC", "-pthread")
 _TARGETS = {"mambakd_scan_fwd": "MambakdScanFwd", "mambakd_scan_bwd": "MambakdScanBwd",

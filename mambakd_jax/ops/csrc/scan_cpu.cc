@@ -61,7 +61,7 @@ inline float FastExp(float x) {
 
 // exp in double precision for x <= 0 (used on the D values of a step, not the D N state updates):
 // x = k ln2 + r, |r| <= ln2 / 2, Taylor to r^12 (error < 1e-15), 2^k from the exponent bits.
-// Below -700 it returns ~1e-304. Vectorises (AVX2: 4 lanes).
+// Below -700 it returns ~1e-304. Vectorises (4 lanes in AVX2, 8 in AVX-512).
 inline double ExpNonPositive(double x) {
   x = std::max(-700.0, std::min(0.0, x));
   const double k = std::floor(x * 1.4426950408889634 + 0.5);
@@ -161,18 +161,25 @@ inline void PrepareStep(int64_t D, const float* __restrict delta_t, const float*
   for (int64_t di = 0; di < D; ++di) dtu[di] = dt[di] * u_t[di];
 }
 
-// kLanes channels as one vector (GCC / Clang vector extension; one AVX2 register), loaded and stored
-// through memcpy so no alignment is assumed.
-typedef float V8 __attribute__((vector_size(32)));
+// kLanes channels as one vector (GCC / Clang vector extension): one AVX-512 register where the
+// build targets AVX-512 (-march=native on such a CPU; with -mprefer-vector-width=512 the compiler
+// keeps it one register), else one AVX2 register. Loaded and stored through memcpy so no alignment
+// is assumed. Each lane is one channel, so the lane count changes no forward result; only the
+// backward's sums over channels (SumLanes) group their terms differently.
+#if defined(__AVX512F__)
+constexpr int64_t kLanes = 16;
+#else
 constexpr int64_t kLanes = 8;
+#endif
+typedef float VecF __attribute__((vector_size(kLanes * sizeof(float))));
 
-inline V8 Load8(const float* p) {
-  V8 v;
+inline VecF LoadV(const float* p) {
+  VecF v;
   std::memcpy(&v, p, sizeof v);
   return v;
 }
 
-inline void Store8(float* p, V8 v) { std::memcpy(p, &v, sizeof v); }
+inline void StoreV(float* p, VecF v) { std::memcpy(p, &v, sizeof v); }
 
 // One step of the recurrence for one row: h <- exp(dt A) h + (dt u) B, acc = sum_n C h. The state
 // and A are laid out (N, D), so every inner loop runs over the contiguous channel axis; channels go
@@ -184,18 +191,18 @@ inline void Step(int64_t D, int64_t N, const float* __restrict dt, const float* 
                  float* __restrict h, float* __restrict acc, float* __restrict decay = nullptr) {
   int64_t d0 = 0;
   for (; d0 + kLanes <= D; d0 += kLanes) {
-    const V8 dtv = Load8(dt + d0), dtuv = Load8(dtu + d0);
-    V8 accv = {};
+    const VecF dtv = LoadV(dt + d0), dtuv = LoadV(dtu + d0);
+    VecF accv = {};
     for (int64_t ni = 0; ni < N; ++ni) {
-      const V8 x = dtv * Load8(a_r + ni * D + d0);
-      V8 a;
+      const VecF x = dtv * LoadV(a_r + ni * D + d0);
+      VecF a;
       for (int64_t l = 0; l < kLanes; ++l) a[l] = FastExp(x[l]);
-      const V8 hv = a * Load8(h + ni * D + d0) + dtuv * b_t[ni];
-      if (decay != nullptr) Store8(decay + ni * D + d0, a);
-      Store8(h + ni * D + d0, hv);
+      const VecF hv = a * LoadV(h + ni * D + d0) + dtuv * b_t[ni];
+      if (decay != nullptr) StoreV(decay + ni * D + d0, a);
+      StoreV(h + ni * D + d0, hv);
       accv += hv * c_t[ni];
     }
-    Store8(acc + d0, accv);
+    StoreV(acc + d0, accv);
   }
   for (; d0 < D; ++d0) {
     float accd = 0.f;
@@ -210,10 +217,10 @@ inline void Step(int64_t D, int64_t N, const float* __restrict dt, const float* 
   }
 }
 
-// dB_t[n] and dC_t[n] are sums over channels: they are kept as 8 partial sums in one AVX2-sized
-// vector and added in a fixed order at the end (a single running float sum cannot be vectorised
+// dB_t[n] and dC_t[n] are sums over channels: they are kept as kLanes partial sums in one vector
+// and added in a fixed order at the end (a single running float sum cannot be vectorised
 // without reordering it, and its chain of dependent adds would bound the whole loop).
-inline float SumLanes(V8 v) {
+inline float SumLanes(VecF v) {
   float s = 0.f;
   for (int64_t l = 0; l < kLanes; ++l) s += v[l];
   return s;
@@ -227,18 +234,18 @@ inline void AdjointState(int64_t D, float bn, float cn, const float* __restrict 
                          const float* __restrict ht, const float* __restrict hp,
                          float* __restrict cd, float* __restrict dan, float* __restrict sum_gb,
                          float* __restrict sum_qa, float* db_out, float* dc_out) {
-  V8 db = {}, dc = {};
+  VecF db = {}, dc = {};
   int64_t d0 = 0;
   for (; d0 + kLanes <= D; d0 += kLanes) {
-    const V8 a = Load8(decay_n + d0), dy = Load8(dy_t + d0);
-    const V8 g = cn * dy + Load8(cd + d0);
-    const V8 q = g * a * Load8(hp + d0);
-    Store8(sum_gb + d0, Load8(sum_gb + d0) + g * bn);
-    Store8(sum_qa + d0, Load8(sum_qa + d0) + q * Load8(an + d0));
-    Store8(dan + d0, Load8(dan + d0) + q * Load8(dt_t + d0));
-    db += g * Load8(dtu_t + d0);
-    dc += dy * Load8(ht + d0);
-    Store8(cd + d0, a * g);
+    const VecF a = LoadV(decay_n + d0), dy = LoadV(dy_t + d0);
+    const VecF g = cn * dy + LoadV(cd + d0);
+    const VecF q = g * a * LoadV(hp + d0);
+    StoreV(sum_gb + d0, LoadV(sum_gb + d0) + g * bn);
+    StoreV(sum_qa + d0, LoadV(sum_qa + d0) + q * LoadV(an + d0));
+    StoreV(dan + d0, LoadV(dan + d0) + q * LoadV(dt_t + d0));
+    db += g * LoadV(dtu_t + d0);
+    dc += dy * LoadV(ht + d0);
+    StoreV(cd + d0, a * g);
   }
   for (; d0 < D; ++d0) {  // channels past the last multiple of kLanes go to lane 0
     const float a = decay_n[d0];
