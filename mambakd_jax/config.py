@@ -263,6 +263,9 @@ def _bev_config(scale: str) -> ml_collections.ConfigDict:
   bev.num_filters = [128, 128, 256]
   bev.upsample_strides = [0.5, 1, 2]
   bev.num_upsample_filters = [128, 128, 128]
+  # Inference: the first block's first 3x3 conv and 1x1 shortcut on the occupied BEV cells only
+  # (the same parameters and sums; False: dense, as in training).
+  bev.occupied_first = True
   if scale in SMALL_SCALES:
     div = _demo_div(scale)
     bev.num_filters = [128 // div, 128 // div, 256 // div]

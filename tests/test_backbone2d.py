@@ -122,3 +122,54 @@ def test_bad_config_raises():
   with pytest.raises(ValueError, match="different sizes"):
     net = BaseBEVResBackbone([0, 0], [1, 2], [4, 4], [1, 1], [4, 4])
     net.init(jax.random.PRNGKey(0), jnp.zeros((1, 8, 8, 4)), False)
+
+
+def _sparse_map(rng, shape, frac):
+  x = rng.normal(size=shape).astype(np.float32)
+  x[rng.random(shape[:3]) > frac] = 0
+  x[0, 0, 0] = 1.0          # corners: the taps that leave the map
+  x[-1, -1, -1] = -2.0
+  return x
+
+
+@pytest.mark.parametrize("frac,chunk", [(0.1, 16), (0.0, 16), (1.0, 64)])
+def test_occupied_convs_vs_numpy(frac, chunk):
+  """conv3x3_occupied / dense_occupied against a naive float64 conv, over several loop chunks, an
+  all-empty map (one occupied corner per sample only) and a fully occupied one."""
+  from mambakd_jax.ops.bev import conv3x3_occupied, dense_occupied, occupied_cells
+  rng = np.random.default_rng(3)
+  x = _sparse_map(rng, (2, 13, 11, 5), frac)
+  k3 = rng.normal(size=(3, 3, 5, 4)).astype(np.float32)
+  k1 = rng.normal(size=(5, 4)).astype(np.float32)
+  cells = occupied_cells(jnp.asarray(x), chunk)
+  assert int(cells.count) == int(np.any(x != 0, axis=-1).sum())
+  y3 = np.asarray(jax.jit(conv3x3_occupied)(jnp.asarray(x), jnp.asarray(k3), cells))
+  y1 = np.asarray(jax.jit(dense_occupied)(jnp.asarray(x), jnp.asarray(k1), cells))
+  for b in range(2):
+    np.testing.assert_allclose(y3[b], _np_conv(x[b].astype(np.float64), k3.astype(np.float64), 1, 1),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(y1[b], x[b].astype(np.float64) @ k1, rtol=1e-5, atol=1e-5)
+
+
+def test_occupied_first_block_is_the_dense_backbone():
+  """At inference the first block's conv1 / shortcut on the occupied cells give the dense backbone's
+  output (same variables); init creates the same parameters in both modes; training is dense."""
+  cfg = make_config("tiny", name="teacher", width_3db=1, width_bb=1, width_dh=1, depth_3db=1)
+  bev = cfg.model.bev
+  kw = dict(layer_nums=tuple(bev.layer_nums), layer_strides=tuple(bev.layer_strides),
+            num_filters=tuple(bev.num_filters), upsample_strides=tuple(bev.upsample_strides),
+            num_upsample_filters=tuple(bev.num_upsample_filters))
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(_sparse_map(rng, (2, 16, 16, 8), 0.15))
+  occ, dense = BaseBEVResBackbone(**kw), BaseBEVResBackbone(**kw, occupied_first=False)
+  v_eval = occ.init(jax.random.PRNGKey(0), x, train=False)
+  v_train = dense.init(jax.random.PRNGKey(0), x, train=True)
+  assert jax.tree.all(jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), v_eval, v_train))
+  variables = _randomise_stats(v_eval, rng)
+  out = occ.apply(variables, x, train=False)
+  ref = dense.apply(variables, x, train=False)
+  np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-5, atol=2e-5)
+  jaxpr = str(jax.make_jaxpr(lambda v: occ.apply(v, x, train=False))(variables))
+  assert "while" in jaxpr
+  g = jax.grad(lambda v: jnp.sum(occ.apply(v, x, train=True, mutable=["batch_stats"])[0]))(variables)
+  assert all(np.isfinite(np.asarray(a)).all() for a in jax.tree.leaves(g))

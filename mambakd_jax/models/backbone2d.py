@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from mambakd_jax.ops.bev import OccupiedCells, conv3x3_occupied, dense_occupied, occupied_cells
 
 # PyTorch BatchNorm2d(eps=1e-3, momentum=0.01) == flax momentum 0.99 (running-average decay).
 _BN_EPS = 1e-3
@@ -35,8 +37,9 @@ class PatchConv(nn.Module):
   transpose: bool = False
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
-    """x (B, H, W, C) -> (B, H', W', features)."""
+  def __call__(self, x: jax.Array, cells: Optional[OccupiedCells] = None) -> jax.Array:
+    """x (B, H, W, C) -> (B, H', W', features). `cells` (1x1, stride 1 only): x is zero outside
+    these cells, and the product is computed on them only (`ops.bev.dense_occupied`)."""
     k, s = int(self.size), int(self.stride)
     if not (s == k or (k == 1 and s >= 1)) or (self.transpose and s != k):
       raise ValueError(f"PatchConv needs stride == size (or a strided 1x1), got size {k}, stride {s}")
@@ -48,6 +51,10 @@ class PatchConv(nn.Module):
       y = jnp.dot(x.reshape(b * h * w, c), kk.astype(x.dtype))
       return y.reshape(b, h, w, k, k, self.features).transpose(0, 1, 3, 2, 4, 5).reshape(
           b, h * k, w * k, self.features)
+    if cells is not None:
+      if k != 1 or s != 1 or self.transpose:
+        raise ValueError("PatchConv takes occupied cells for a 1x1, stride-1 conv only")
+      return dense_occupied(x, kernel.reshape(c, self.features), cells)
     if k == 1:
       x = x[:, ::s, ::s]
       hh, ww = x.shape[1], x.shape[2]
@@ -60,23 +67,47 @@ class PatchConv(nn.Module):
     return y.reshape(b, hh, ww, self.features)
 
 
+class OccupiedConv3x3(nn.Module):
+  """`nn.Conv(features, (3, 3), padding=1, use_bias=False)` (the same parameter: "kernel" (3, 3, C,
+  features), lecun-normal) of a map that is zero outside `cells`, computed on those cells only
+  (`ops.bev.conv3x3_occupied`)."""
+
+  features: int
+
+  @nn.compact
+  def __call__(self, x: jax.Array, cells: OccupiedCells) -> jax.Array:
+    kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, x.shape[-1], self.features),
+                        jnp.float32)
+    return conv3x3_occupied(x, kernel, cells)
+
+
 class BasicBlock(nn.Module):
-  """ResNet basic block: conv3x3(stride) BN ReLU conv3x3 BN (+ identity or 1x1-conv/BN shortcut) ReLU."""
+  """ResNet basic block: conv3x3(stride) BN ReLU conv3x3 BN (+ identity or 1x1-conv/BN shortcut) ReLU.
+
+  `occupied`: the input is zero outside a few cells (the height-compressed voxels); at inference
+  (train False, stride 1) conv1 and the 1x1 shortcut run on those cells only, with the same
+  parameters and the same sums up to float order. Training keeps the dense convolutions.
+  """
 
   features: int
   stride: int = 1
   downsample: bool = False
+  occupied: bool = False
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
     """x (B, H, W, C) -> (B, H/stride, W/stride, features)."""
     s = (self.stride, self.stride)
-    y = nn.Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)), use_bias=False, name="conv1")(x)
+    cells = occupied_cells(x) if self.occupied and not train and self.stride == 1 else None
+    if cells is not None:
+      y = OccupiedConv3x3(self.features, name="conv1")(x, cells)
+    else:
+      y = nn.Conv(self.features, (3, 3), s, padding=((1, 1), (1, 1)), use_bias=False, name="conv1")(x)
     y = nn.relu(_bn(train, "bn1")(y))
     y = nn.Conv(self.features, (3, 3), (1, 1), padding=((1, 1), (1, 1)), use_bias=False, name="conv2")(y)
     y = _bn(train, "bn2")(y)
     if self.downsample:
-      idt = PatchConv(self.features, 1, self.stride, name="down_conv")(x)
+      idt = PatchConv(self.features, 1, self.stride, name="down_conv")(x, cells)
       idt = _bn(train, "down_bn")(idt)
     else:
       if x.shape[-1] != self.features or self.stride != 1:
@@ -94,6 +125,9 @@ class BaseBEVResBackbone(nn.Module):
   1/u, stride 1/u) (both as `PatchConv`); each without bias, then BN + ReLU. Output = concat of the
   deblocks.
   With the LION config (strides 1,2,2; upsample 0.5,1,2) (B, H, W, C) -> (B, H/2, W/2, sum(U)).
+  The input is the height-compressed voxels, zero on empty cells, so at inference the first block's
+  first conv and shortcut run on the occupied cells only (`BasicBlock.occupied`; `occupied_first`
+  False keeps them dense: the same parameters and outputs up to float summation order).
   """
 
   layer_nums: Sequence[int]
@@ -101,6 +135,7 @@ class BaseBEVResBackbone(nn.Module):
   num_filters: Sequence[int]
   upsample_strides: Sequence[float]
   num_upsample_filters: Sequence[int]
+  occupied_first: bool = True
 
   @property
   def out_channels(self) -> int:
@@ -135,7 +170,8 @@ class BaseBEVResBackbone(nn.Module):
       raise ValueError(f"BEV input must be (B, H, W, C), got shape {x.shape}")
     ups = []
     for i, (n, s, f) in enumerate(zip(self.layer_nums, self.layer_strides, self.num_filters)):
-      x = BasicBlock(f, s, downsample=True, name=f"level{i}_block0")(x, train)
+      x = BasicBlock(f, s, downsample=True, occupied=self.occupied_first and i == 0,
+                     name=f"level{i}_block0")(x, train)
       for j in range(n):
         x = BasicBlock(f, 1, downsample=False, name=f"level{i}_block{j + 1}")(x, train)
       u = self.upsample_strides[i]

@@ -31,6 +31,7 @@ from mambakd_jax.models.sparse_conv_encoder import SparseConvEncoder
 from mambakd_jax.models.vfe import DynamicVoxelVFE
 from mambakd_jax.ops.batch_spec import BATCH_KEYS
 from mambakd_jax.ops.bev import height_compress
+from mambakd_jax.ops.voxels import SparseVoxels
 
 __all__ = ["Detector", "build_detector", "init_detector", "detector_loss", "detector_decode",
            "build_backbone3d", "check_detector_batch"]
@@ -81,14 +82,25 @@ class Detector(nn.Module):
         layer_nums=tuple(int(v) for v in bev.layer_nums), layer_strides=tuple(int(v) for v in bev.layer_strides),
         num_filters=tuple(int(v) for v in bev.num_filters),
         upsample_strides=tuple(float(v) for v in bev.upsample_strides),
-        num_upsample_filters=tuple(int(v) for v in bev.num_upsample_filters))
+        num_upsample_filters=tuple(int(v) for v in bev.num_upsample_filters),
+        occupied_first=bool(bev.get("occupied_first", True)))
     self.head = build_head(c)
 
-  def __call__(self, batch: Mapping[str, jax.Array], train: bool) -> DetectorOutput:
+  def voxel_features(self, batch: Mapping[str, jax.Array], train: bool) -> SparseVoxels:
+    """The VFE's voxels (B * V rows) of a batch."""
     check_detector_batch(batch)
-    voxels = self.vfe(jnp.asarray(batch["points"], jnp.float32), jnp.asarray(batch["point_mask"], bool),
-                      jnp.asarray(batch["point_voxel"], jnp.int32), jnp.asarray(batch["voxel_coords"], jnp.int32),
-                      jnp.asarray(batch["voxel_mask"], bool), train)
+    return self.vfe(jnp.asarray(batch["points"], jnp.float32), jnp.asarray(batch["point_mask"], bool),
+                    jnp.asarray(batch["point_voxel"], jnp.int32), jnp.asarray(batch["voxel_coords"], jnp.int32),
+                    jnp.asarray(batch["voxel_mask"], bool), train)
+
+  def bev_and_head(self, final: SparseVoxels, train: bool) -> Tuple[Any, jax.Array, jax.Array]:
+    """(head outputs, BEV map, BEV input) of the 3D backbone's final voxels."""
+    bev_in = height_compress(final)
+    bev = self.backbone2d(bev_in, train)
+    return self.head(bev, train), bev, bev_in
+
+  def __call__(self, batch: Mapping[str, jax.Array], train: bool) -> DetectorOutput:
+    voxels = self.voxel_features(batch, train)
     if isinstance(self.backbone3d, MambaBackbone3D):
       # The first block runs on the batch's own rung; later stages keep room for voxel diffusion.
       b, v = batch["voxel_coords"].shape[:2]
@@ -97,9 +109,7 @@ class Detector(nn.Module):
                                              stage_capacities=tuple(b * r for r in rows))
     else:
       final, blocks, stats = self.backbone3d(voxels, train, return_stats=True)
-    bev_in = height_compress(final)
-    bev = self.backbone2d(bev_in, train)
-    head_out = self.head(bev, train)
+    head_out, bev, bev_in = self.bev_and_head(final, train)
     stats = dict(stats)
     stats["num_voxels"] = voxels.num_valid()
     return DetectorOutput(head=head_out, voxels=final, block_voxels=blocks, bev=bev, bev_in=bev_in, stats=stats)
