@@ -352,7 +352,10 @@ class MambaBackbone3D(nn.Module):
 
   @nn.compact
   def __call__(self, voxels: SparseVoxels, train: bool, return_stats: bool = False,
-               stage_capacities: Optional[Sequence[int]] = None):
+               stage_capacities: Optional[Sequence[int]] = None, stages: Optional[Tuple[int, int]] = None):
+    """`stages` (start, stop): run only stages start..stop-1 of the num_blocks + 1 stages (stage i <
+    num_blocks: block i and its dow; stage num_blocks: `linear_out`; `input_proj` belongs to stage 0),
+    e.g. to read the real voxel count between stages (`deploy.staged`). Default: all of them."""
     b = self.cfg
     kind = str(b.type)
     if kind not in ("multi_branch", "lion"):
@@ -367,14 +370,17 @@ class MambaBackbone3D(nn.Module):
     mk = _mamba_kwargs(b)
     ratio = float(b.coarse_capacity)
     x = voxels
-    stages = [x.capacity] * n_blocks if stage_capacities is None else [int(c) for c in stage_capacities]
-    if len(stages) != n_blocks:
-      raise ValueError(f"stage_capacities has {len(stages)} entries, expected num_blocks={n_blocks}")
-    if x.num_channels != dim:
+    start, stop = (0, n_blocks + 1) if stages is None else (int(stages[0]), int(stages[1]))
+    if not 0 <= start < stop <= n_blocks + 1:
+      raise ValueError(f"stages must be (start, stop) with 0 <= start < stop <= {n_blocks + 1}, got {stages}")
+    caps = [x.capacity] * n_blocks if stage_capacities is None else [int(c) for c in stage_capacities]
+    if len(caps) != n_blocks:
+      raise ValueError(f"stage_capacities has {len(caps)} entries, expected num_blocks={n_blocks}")
+    if start == 0 and x.num_channels != dim:
       x = x.with_features(nn.Dense(dim, dot_general=dense_dot_general, name="input_proj")(x.features))
     dropped = jnp.zeros((), jnp.int32)
     outs = []
-    for i in range(n_blocks):
+    for i in range(start, min(stop, n_blocks)):
       # A block keeps its voxel set: its convolutions and the dow's descriptor share one table.
       nbr = voxel_neighbors(x)
       if kind == "lion":
@@ -387,12 +393,13 @@ class MambaBackbone3D(nn.Module):
       dropped = dropped + d
       outs.append(x)
       parent, c2p = PatchMerging3D(dim, (1, 1, int(dow_z[i])), diffusion=bool(b.diffusion),
-                                   diff_scale=float(b.diff_scale), out_capacity=stages[i],
+                                   diff_scale=float(b.diff_scale), out_capacity=caps[i],
                                    name=f"dow{i}")(x, neighbors=nbr)
       dropped = dropped + count_dropped(x.mask, c2p)
       x = parent
-    x = LIONLayer(dim, tuple(b.out_window), int(b.out_group_size), shift=bool(b.shift), name="linear_out",
-                  **mk)(x, train)
+    if stop > n_blocks:
+      x = LIONLayer(dim, tuple(b.out_window), int(b.out_group_size), shift=bool(b.shift), name="linear_out",
+                    **mk)(x, train)
     if return_stats:
       return x, tuple(outs), {"dropped_voxels": dropped}
     return x, tuple(outs)

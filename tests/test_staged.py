@@ -1,0 +1,59 @@
+"""deploy/staged.py: the staged forward against the single-jit forward of the same variables, and the
+row ladder against its definition."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mambakd_jax.bench.complexity import make_point_batch
+from mambakd_jax.config import make_config
+from mambakd_jax.deploy.staged import StagedForward, row_rung
+from mambakd_jax.models.detector import build_detector, init_detector
+
+
+@pytest.mark.parametrize("growth", [1.125, 1.5])
+def test_row_rung_is_the_smallest_ladder_rung(growth):
+  ladder = sorted({256 * math.ceil(growth ** k) for k in range(200)})
+  for n in list(range(1, 3000, 7)) + [7783, 11140, 14219, 60000, 123457]:
+    want = min(r for r in ladder if r >= n)
+    assert row_rung(n, growth) == want
+  with pytest.raises(ValueError):
+    row_rung(10, 1.0)
+
+
+def _cloud(config, seed):
+  rng = np.random.default_rng(seed)
+  r = config.data.point_cloud_range
+  n = 500
+  pts = np.stack([rng.uniform(r[0], r[3], n), rng.uniform(r[1], r[4], n), rng.uniform(r[2], r[5], n),
+                  rng.uniform(0, 1, n), np.zeros(n)], 1).astype(np.float32)
+  blob = rng.normal(size=(400, 5)).astype(np.float32) * [1.0, 1.0, 0.3, 0.0, 0.0]
+  return np.concatenate([pts, blob + [2.0, -1.0, -1.0, 0.5, 0.0]])
+
+
+@pytest.mark.parametrize("growth", [1.125, 1.01])
+def test_staged_forward_matches_single_jit(growth):
+  """Same head outputs as `Detector.apply` (float tolerance), every stage on a rung of its own real
+  voxels (no more rows than the single-jit capacities), and no voxel dropped."""
+  c = make_config("tiny")
+  batch = make_point_batch([_cloud(c, 0)], c)
+  jb = {k: jnp.asarray(v) for k, v in batch.items()}
+  variables = init_detector(c, jax.random.PRNGKey(0), batch)
+  # Random BatchNorm statistics so that inference is a non-trivial affine map.
+  rng = np.random.default_rng(1)
+  variables["batch_stats"] = jax.tree.map(
+      lambda a: np.abs(a + 0.2 * rng.normal(size=a.shape)).astype(np.float32), variables["batch_stats"])
+  out = jax.jit(lambda v, b: build_detector(c).apply(v, b, train=False))(variables, jb)
+  head, stats = StagedForward(c, growth)(variables, jb)
+  assert stats["dropped_voxels"] == 0 and int(out.stats["dropped_voxels"]) == 0
+  single = [x.capacity for x in out.block_voxels] + [out.voxels.capacity]
+  real = [int(x.num_valid()) for x in out.block_voxels] + [int(out.voxels.num_valid())]
+  assert stats["stage_voxels"] == real
+  assert all(r <= s for r, s in zip(stats["stage_rows"][1:], single[1:]))
+  assert all(v <= r for v, r in zip(real, stats["stage_rows"]))
+  assert stats["stage_rows"][0] == single[0]
+  for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(out.head)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * (1 + float(jnp.max(jnp.abs(b)))))
