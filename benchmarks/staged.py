@@ -51,12 +51,11 @@ def main() -> None:
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
     variables = init_detector(cfg, jax.random.PRNGKey(0), batch)
     det = build_detector(cfg)
-    whole = jax.jit(lambda v, b: (lambda o: (o.head, [x.capacity for x in o.block_voxels] + [o.voxels.capacity]))(
-        det.apply(v, b, train=False)))
+    whole = lambda v, b: (lambda o: [x.mask for x in o.block_voxels] + [o.voxels.mask])(det.apply(v, b, train=False))
     t0 = time.perf_counter()
     single = jax.jit(lambda v, b: det.apply(v, b, train=False).head).lower(variables, jb).compile()
     c_single = time.perf_counter() - t0
-    caps = jax.eval_shape(whole, variables, jb)[1]
+    caps = [int(m.shape[0]) for m in jax.eval_shape(whole, variables, jb)]
     staged = StagedForward(cfg, args.growth)
     t0 = time.perf_counter()
     head_s, stats = staged(variables, jb)

@@ -448,6 +448,7 @@ def make_config(arg: Optional[str] = None, *, name: str = "teacher", width_3db: 
   c.eval.livox_min_precision = 0.1
   c.eval.latency_runs = 20
   c.eval.latency_warmup = 3
+  c.eval.complexity_staged = True     # --mode complexity times deploy/staged.py (False: the single-jit forward)
   if scale in SMALL_SCALES:
     c.eval.latency_runs = 5         # CPU demo: a median of 5 batch-1 runs is enough to compare models
     c.eval.latency_warmup = 1

@@ -218,7 +218,8 @@ def _output_file(workdir: str, name: str) -> Tuple[str, str]:
 def mode_complexity(config, points_path: Optional[str]) -> Dict[str, Any]:
   from mambakd_jax.bench.complexity import measure_complexity
   pts = read_points(config, points_path) if points_path else None
-  r = measure_complexity(config, pts, runs=int(config.eval.latency_runs), warmup=int(config.eval.latency_warmup))
+  r = measure_complexity(config, pts, runs=int(config.eval.latency_runs), warmup=int(config.eval.latency_warmup),
+                         staged=bool(config.eval.get("complexity_staged", True)))
   return {"mode": "complexity", "config": config.name, **r}
 
 

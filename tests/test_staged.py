@@ -57,3 +57,13 @@ def test_staged_forward_matches_single_jit(growth):
   assert stats["stage_rows"][0] == single[0]
   for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(out.head)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * (1 + float(jnp.max(jnp.abs(b)))))
+
+
+def test_measure_complexity_times_the_staged_forward():
+  from mambakd_jax.bench.complexity import measure_complexity
+  c = make_config("tiny")
+  r = measure_complexity(c, _cloud(c, 2), runs=1, warmup=0)
+  assert r["latency_forward"] == "staged" and r["latency_ms"] > 0
+  assert len(r["stage_rows"]) == int(c.model.backbone3d.num_blocks) + 1
+  assert r["stage_voxels"][0] == r["num_voxels"]
+  assert all(v <= rows for v, rows in zip(r["stage_voxels"], r["stage_rows"]))

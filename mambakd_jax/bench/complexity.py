@@ -278,11 +278,13 @@ def frame_batch(config: Any, points: Optional[np.ndarray]) -> Dict[str, np.ndarr
 
 
 def measure_complexity(config: Any, points: Optional[np.ndarray] = None, runs: int = 20,
-                       warmup: int = 3) -> Dict[str, Any]:
+                       warmup: int = 3, staged: bool = True) -> Dict[str, Any]:
   """params, activations, latency_ms (median), latency_p90_ms, device, num_voxels for batch 1.
 
   `points` (P, F) numpy (None: `synthetic_frame`). Parameters are random (complexity does not
-  depend on the weights); inference mode (running BatchNorm statistics)."""
+  depend on the weights); inference mode (running BatchNorm statistics). `staged`: time
+  `deploy.staged.StagedForward` (each 3D stage on a rung of its real voxels; its rows per stage are
+  returned as stage_rows) instead of the single-jit forward."""
   from mambakd_jax.models.detector import build_detector, init_detector
   batch = frame_batch(config, points)
   jb = {k: jnp.asarray(v) for k, v in batch.items()}
@@ -296,11 +298,20 @@ def measure_complexity(config: Any, points: Optional[np.ndarray] = None, runs: i
   flat_model = build_detector(flat)
   flat_vars = init_detector(flat, jax.random.PRNGKey(0), batch)
   acts = jax.jit(lambda v, b: count_activations(flat_model, v, b))(flat_vars, jb)
-  fwd = jax.jit(lambda v, b: model.apply(v, b, train=False).head)
+  extra: Dict[str, Any] = {}
+  if staged:
+    from mambakd_jax.deploy.staged import StagedForward
+    fwd = StagedForward(config)
+    stats = fwd(variables, jb)[1]
+    if stats:
+      extra = {"stage_rows": stats["stage_rows"], "stage_voxels": stats["stage_voxels"]}
+  else:
+    fwd = jax.jit(lambda v, b: model.apply(v, b, train=False).head)
   times = time_fn(fwd, (variables, jb), runs, warmup)
   return {
       "params": int(params), "activations": int(round(float(acts))),
       "latency_ms": float(np.median(times)), "latency_p90_ms": float(np.percentile(times, 90)),
+      "latency_forward": "staged" if staged else "single_jit", **extra,
       "device": _device_string(), "num_points": int(batch["point_mask"].sum()),
       "num_voxels": int(batch["voxel_mask"].sum()), "runs": int(runs), "warmup": int(warmup),
   }
