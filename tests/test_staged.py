@@ -67,3 +67,15 @@ def test_measure_complexity_times_the_staged_forward():
   assert len(r["stage_rows"]) == int(c.model.backbone3d.num_blocks) + 1
   assert r["stage_voxels"][0] == r["num_voxels"]
   assert all(v <= rows for v, rows in zip(r["stage_voxels"], r["stage_rows"]))
+
+
+def test_activation_count_does_not_depend_on_the_occupied_bev_convs():
+  from mambakd_jax.bench.complexity import count_activations
+  counts = []
+  for occupied in (True, False):
+    c = make_config("tiny")
+    c.model.bev.occupied_first = occupied
+    batch = {k: jnp.asarray(v) for k, v in make_point_batch([_cloud(c, 3)], c).items()}
+    variables = init_detector(c, jax.random.PRNGKey(0), batch)
+    counts.append(int(jax.jit(lambda v, b: count_activations(build_detector(c), v, b))(variables, batch)))
+  assert counts[0] == counts[1] > 0

@@ -178,7 +178,8 @@ def synthetic_frame(config: Any, seed: int = 0, num_points: Optional[int] = None
 
 
 # ----------------------------------------------------------------------------- activations
-_LEAF_TYPES = ("Dense", "DenseGeneral", "Conv", "ConvTranspose", "PatchConv", "DepthwiseConv1D", "Einsum")
+_LEAF_TYPES = ("Dense", "DenseGeneral", "Conv", "ConvTranspose", "PatchConv", "OccupiedConv3x3", "DepthwiseConv1D",
+               "Einsum")
 # Modules that run a functional sparse conv (subm_conv3d / strided sparse conv) themselves.
 _SPARSE_CONV_OWNERS = ("PatchMerging3D", "ShallowBranch", "SubMConvBNReLU", "StridedSparseConv")
 
