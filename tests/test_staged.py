@@ -79,3 +79,22 @@ def test_activation_count_does_not_depend_on_the_occupied_bev_convs():
     variables = init_detector(c, jax.random.PRNGKey(0), batch)
     counts.append(int(jax.jit(lambda v, b: count_activations(build_detector(c), v, b))(variables, batch)))
   assert counts[0] == counts[1] > 0
+
+
+def test_a_stage_that_drops_reruns_on_a_larger_rung():
+  """With LION's internal merge levels at 0.4 of a block's rows and the tightest ladder, block 1's
+  first rungs run out of merge slots: it re-runs on larger rungs until none is lost, and the result
+  is the single-jit forward's (which has room: its block 1 gets 2,048 rows)."""
+  c = make_config("tiny")
+  c.model.backbone3d.coarse_capacity = 0.4
+  batch = {k: jnp.asarray(v) for k, v in make_point_batch([_cloud(c, 0)], c).items()}
+  variables = init_detector(c, jax.random.PRNGKey(0), batch)
+  out = jax.jit(lambda v, b: build_detector(c).apply(v, b, train=False))(variables, batch)
+  staged = StagedForward(c, 1.01)
+  head, stats = staged(variables, batch)
+  assert int(out.stats["dropped_voxels"]) == 0 and stats["dropped_voxels"] == 0
+  tried = sorted(rows for i, rows in staged._blocks if i == 1)
+  assert len(tried) >= 2
+  assert stats["stage_rows"][1] > row_rung(stats["stage_voxels"][1], 1.01)
+  for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(out.head)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * (1 + float(jnp.max(jnp.abs(b)))))

@@ -22,11 +22,9 @@ import math
 from typing import Any, Dict, List, Mapping, Tuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mambakd_jax.data.buckets import ROW_MULTIPLE
-from mambakd_jax.models.backbone3d import MambaBackbone3D
 from mambakd_jax.models.detector import build_detector
 from mambakd_jax.ops.merge import diffusion_capacity
 from mambakd_jax.ops.voxels import SparseVoxels
