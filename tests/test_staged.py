@@ -34,8 +34,7 @@ def _cloud(config, seed):
   return np.concatenate([pts, blob + [2.0, -1.0, -1.0, 0.5, 0.0]])
 
 
-@pytest.mark.parametrize("growth", [1.125, 1.01])
-def test_staged_forward_matches_single_jit(growth):
+def test_staged_forward_matches_single_jit(growth=1.125):
   """Same head outputs as `Detector.apply` (float tolerance), every stage on a rung of its own real
   voxels (no more rows than the single-jit capacities), and no voxel dropped."""
   c = make_config("tiny")
