@@ -13,15 +13,11 @@ between the two, and the BEV backbone alone on the frame's own BEV input, timed 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import time
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
-FRAME = os.path.join(ROOT, "tests", "data", "mmdet3d_demo_nuscenes",
-                     "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin")
+from inference import FRAME  # the real nuScenes key frame (benchmarks/inference.py also puts the repo on sys.path)
 
 
 def main() -> None:

@@ -62,7 +62,7 @@ class StagedForward:
     self.num_blocks = int(b.num_blocks)
     self.diff_scale = float(b.diff_scale) if bool(b.diffusion) else 0.0
     m = self.model
-    self._vfe = jax.jit(lambda v, batch: m.apply(v, batch, False, method=lambda mod, bt, t: mod.voxel_features(bt, t)))
+    self._vfe = jax.jit(lambda v, batch: m.apply(v, batch, False, method="voxel_features"))
     self._blocks: Dict[Tuple[int, int], Any] = {}
     self._tail = jax.jit(self._tail_fn)
     self._whole = jax.jit(lambda v, batch: m.apply(v, batch, train=False).head)
