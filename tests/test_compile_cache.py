@@ -22,8 +22,10 @@ def _multi_kernel_fn(tag: float, layers: int = 6, op=jnp.cos):
 
 
 def _fresh_tag() -> float:
-  """A constant no earlier run used: the function gets a new cache key, so it is compiled, not loaded."""
-  return 1.0 + (uuid.uuid4().int % 10_000) * 1e-4
+  """A constant no earlier run used: the function gets a new cache key, so it is compiled, not loaded
+  (an executable loaded from the persistent cache re-serializes without its object files). One of the
+  2**23 float32 values in [1, 2): the cache directory outlives a run, so a few thousand tags collide."""
+  return 1.0 + (uuid.uuid4().int % 2**23) / 2**23
 
 
 def _entries(cache_dir: str, module: str):
