@@ -24,6 +24,9 @@ compiled (lazily, as in training) and the step time is the mean over the batches
               passes as one nn.scan over stacked parameters: fewer kernels to compile).
   llvm_o1:    the configs as they are, XLA:CPU's kernels compiled at LLVM -O1 instead of XLA's
               default -O2 (XLA_FLAGS=--xla_backend_optimization_level=1 in the child).
+  mlir_emitters: the configs as they are, XLA:CPU's fusions emitted by the MLIR fusion emitters
+              (XLA's default; XLA_FLAGS=--xla_cpu_use_fusion_emitters=true in the child) instead of
+              the LLVM IR emitter that mambakd_jax/xla_flags.py selects.
 
 --cache DIR: the children use the persistent compilation cache in DIR instead of none; run the same
 command twice and the second run's compile column is the time to load the executables, with the
@@ -57,7 +60,7 @@ sys.path.insert(0, ROOT)
 from mambakd_jax.bench import host  # noqa: E402
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked", "llvm_o1")
+VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked", "llvm_o1", "mlir_emitters")
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -69,7 +72,7 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.model.backbone3d.scan_method = "fused"
   elif variant == "stacked":
     cfg.model.backbone3d.stack_directions = True
-  elif variant not in ("current", "default_malloc", "llvm_o1"):
+  elif variant not in ("current", "default_malloc", "llvm_o1", "mlir_emitters"):
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
 
@@ -367,6 +370,11 @@ def main() -> None:
       c_env = dict(env)
       if variant == "llvm_o1":
         c_env["XLA_FLAGS"] = (c_env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
+      if variant == "mlir_emitters":
+        from mambakd_jax import xla_flags
+        c_env["XLA_FLAGS"] = xla_flags.with_cpu_flags(" ".join(
+            f for f in c_env.get("XLA_FLAGS", "").split() if f not in xla_flags.CPU_FLAGS),
+            ("--xla_cpu_use_fusion_emitters=true",))
       if variant == "default_malloc":
         c_env.pop("GLIBC_TUNABLES", None)
         from mambakd_jax.hostmem import OPT_OUT
@@ -394,7 +402,7 @@ def main() -> None:
           print(f"    {kms:8.1f} ms x{kn:<6d} {k[:34]:34s} | {wms:8.1f} ms x{wn:<6d} {w[:40]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "fused_scan", "default_malloc", "stacked", "llvm_o1"):
+    for base in ("baseline", "fused_scan", "default_malloc", "stacked", "llvm_o1", "mlir_emitters"):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "
