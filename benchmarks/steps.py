@@ -24,9 +24,9 @@ compiled (lazily, as in training) and the step time is the mean over the batches
               passes as one nn.scan over stacked parameters: fewer kernels to compile).
   llvm_o1:    the configs as they are, XLA:CPU's kernels compiled at LLVM -O1 instead of XLA's
               default -O2 (XLA_FLAGS=--xla_backend_optimization_level=1 in the child).
-  mlir_emitters: the configs as they are, XLA:CPU's fusions emitted by the MLIR fusion emitters
-              (XLA's default; XLA_FLAGS=--xla_cpu_use_fusion_emitters=true in the child) instead of
-              the LLVM IR emitter that mambakd_jax/xla_flags.py selects.
+  mlir_emitters: the configs as they are, the steps compiled with XLA:CPU's default MLIR fusion
+              emitters instead of the LLVM IR emitter of mambakd_jax/xla_flags.py's training options
+              (MAMBAKD_XLA_CPU_FLAGS=0 in the child).
 
 --cache DIR: the children use the persistent compilation cache in DIR instead of none; run the same
 command twice and the second run's compile column is the time to load the executables, with the
@@ -210,6 +210,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
   from mambakd_jax.models.initialize import fast_init
   from mambakd_jax.train import loop
   from mambakd_jax.pipeline import datasets, load_config_file, example_batch
+  from mambakd_jax.xla_flags import train_compiler_options
 
   t_cfg = load_config_file("teacher", scale)
   s_cfg = load_config_file(student, scale)
@@ -227,7 +228,8 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
   if step in ("teacher", "student"):
     state = loop.create_state(cfg.train, variables, total, rng)
     from mambakd_jax.train import step as train_step
-    fn = jax.jit(train_step.make_step(fns, loop.lr_schedule(cfg.train, total)), donate_argnums=())
+    fn = jax.jit(train_step.make_step(fns, loop.lr_schedule(cfg.train, total)), donate_argnums=(),
+                 compiler_options=train_compiler_options())
     args_of = lambda b: (state, b)
   else:
     from mambakd_jax.distill import registry
@@ -241,11 +243,11 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
     state = loop.create_state(s_cfg.train, variables, total, rng, {kd.param_key: kd_params})
     lr_fn = loop.lr_schedule(s_cfg.train, total)
     if variant == "baseline":  # one executable: teacher forward + student step
-      fn = jax.jit(train_step.make_step(fns, lr_fn, kd, teacher_fns=t_fns))
+      fn = jax.jit(train_step.make_step(fns, lr_fn, kd, teacher_fns=t_fns), compiler_options=train_compiler_options())
       args_of = lambda b: (state, t_vars, b)
     else:  # as the pipeline: the teacher forward and the student's step, two executables
-      t_fwd = jax.jit(train_step.teacher_forward(t_fns))
-      fn = _Composed(t_fwd, jax.jit(train_step.make_step(fns, lr_fn, kd)))
+      t_fwd = jax.jit(train_step.teacher_forward(t_fns), compiler_options=train_compiler_options())
+      fn = _Composed(t_fwd, jax.jit(train_step.make_step(fns, lr_fn, kd), compiler_options=train_compiler_options()))
       args_of = lambda b: (state, t_vars, b)
 
   rungs = {}
@@ -371,10 +373,8 @@ def main() -> None:
       if variant == "llvm_o1":
         c_env["XLA_FLAGS"] = (c_env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
       if variant == "mlir_emitters":
-        from mambakd_jax import xla_flags
-        c_env["XLA_FLAGS"] = xla_flags.with_cpu_flags(" ".join(
-            f for f in c_env.get("XLA_FLAGS", "").split() if f not in xla_flags.CPU_FLAGS),
-            ("--xla_cpu_use_fusion_emitters=true",))
+        from mambakd_jax.xla_flags import OPT_OUT as XLA_OPT_OUT
+        c_env[XLA_OPT_OUT] = "0"
       if variant == "default_malloc":
         c_env.pop("GLIBC_TUNABLES", None)
         from mambakd_jax.hostmem import OPT_OUT

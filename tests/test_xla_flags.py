@@ -1,47 +1,63 @@
-"""The XLA:CPU flags mambakd_jax sets on import (mambakd_jax/xla_flags.py)."""
+"""The training executables' XLA compiler options (mambakd_jax/xla_flags.py)."""
 
-import os
-import subprocess
-import sys
+import uuid
 
-from mambakd_jax import xla_flags
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-
-def test_with_cpu_flags_appends_only_absent_names():
-  assert xla_flags.with_cpu_flags("") == "--xla_cpu_use_fusion_emitters=false"
-  assert xla_flags.with_cpu_flags(" --a=1 ") == "--a=1 --xla_cpu_use_fusion_emitters=false"
-  kept = "--xla_cpu_use_fusion_emitters=true --b"
-  assert xla_flags.with_cpu_flags(kept) == kept, "the user's value of a flag wins"
-  assert xla_flags.with_cpu_flags("--x=1", ("--x=2", "--y=3")) == "--x=1 --y=3"
+from mambakd_jax import compile_cache, xla_flags
 
 
-def test_apply_and_opt_out():
-  env = {"XLA_FLAGS": "--a=1"}
-  assert xla_flags.apply(env) == {"XLA_FLAGS": "--a=1 --xla_cpu_use_fusion_emitters=false"}
-  assert xla_flags.apply(env) == {}, "idempotent"
-  off = {xla_flags.OPT_OUT: "0"}
-  assert xla_flags.apply(off) == {} and "XLA_FLAGS" not in off
+def test_train_compiler_options_per_platform_and_opt_out(monkeypatch):
+  monkeypatch.delenv(xla_flags.OPT_OUT, raising=False)
+  assert xla_flags.train_compiler_options("cpu") == {"xla_cpu_use_fusion_emitters": False}
+  assert xla_flags.train_compiler_options("gpu") is None
+  assert xla_flags.train_compiler_options("tpu") is None
+  monkeypatch.setenv(xla_flags.OPT_OUT, "0")
+  assert xla_flags.train_compiler_options("cpu") is None
 
 
-def _run(code: str, **env) -> str:
-  e = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_flags.OPT_OUT)}
-  e.update(env)
-  p = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, timeout=120)
-  assert p.returncode == 0, p.stderr[-2000:]
-  return p.stdout.strip()
+# A constant of this run: the functions get new persistent-cache keys, so they are compiled, not loaded.
+_TAG = 1.0 + (uuid.uuid4().int % 2**23) / 2**23
 
 
-def test_import_sets_the_flag_before_the_backend_reads_it():
-  """In a fresh process, importing mambakd_jax puts the flag in XLA_FLAGS, and XLA accepts it when
-  the backend starts (an unknown flag would abort the process)."""
-  code = ("import os, mambakd_jax, jax, jax.numpy as jnp\n"
-          "from mambakd_jax import xla_flags\n"
-          "assert not xla_flags.backends_initialized()\n"
-          "print(float(jax.jit(lambda x: jnp.cos(x).sum())(jnp.ones(8))))\n"
-          "assert xla_flags.backends_initialized()\n"
-          "print(os.environ['XLA_FLAGS'])")
-  out = _run(code).splitlines()
-  assert abs(float(out[0]) - 8 * 0.5403023) < 1e-4
-  assert out[1] == "--xla_cpu_use_fusion_emitters=false"
-  assert _run("import os, mambakd_jax; print(os.environ.get('XLA_FLAGS', ''))",
-              **{xla_flags.OPT_OUT: "0"}) == ""
+def _many_kernels(x):
+  for i in range(48):   # reductions split the fusions: ~48 kernels
+    x = jnp.cos(x * (_TAG + i)) - jnp.max(x, axis=i % 2, keepdims=True)
+  return x
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU emitters")
+def test_options_reach_the_compiler(monkeypatch):
+  """With the options XLA:CPU's LLVM IR emitter builds the kernels in one module it splits into at most
+  32 object files; the MLIR fusion emitters give each kernel its own. Same values either way."""
+  monkeypatch.delenv(xla_flags.OPT_OUT, raising=False)
+  x = jnp.linspace(-1.0, 1.0, 64 * 64, dtype=jnp.float32).reshape(64, 64)
+  opts = xla_flags.train_compiler_options()
+  default = jax.jit(_many_kernels).lower(x).compile()
+  legacy = jax.jit(_many_kernels, compiler_options=opts).lower(x).compile()
+  n_default = compile_cache.object_count(default.runtime_executable().serialize())
+  n_legacy = compile_cache.object_count(legacy.runtime_executable().serialize())
+  if n_default == 0 or n_legacy == 0:
+    pytest.skip("an executable came from the persistent cache (re-serialized without object files)")
+  assert n_default >= 48 and n_legacy <= 32
+  np.testing.assert_allclose(np.asarray(legacy(x)), np.asarray(default(x)), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU emitters")
+def test_data_parallel_jit_compiles_with_the_training_options(monkeypatch):
+  """The training steps' jit (`sharding.jit_data_parallel`) builds at most 32 object files for the
+  48-kernel function, as the LLVM IR emitter does."""
+  from mambakd_jax.train import sharding
+  monkeypatch.delenv(xla_flags.OPT_OUT, raising=False)
+  x = jnp.linspace(-2.0, 2.0, 64 * 64, dtype=jnp.float32).reshape(64, 64)
+  step = sharding.jit_data_parallel(lambda s, b: _many_kernels(b["x"]) + s, sharding.make_mesh())
+  compiled = step.lower(jnp.float32(0.5), {"x": x}).compile()
+  n = compile_cache.object_count(compiled.runtime_executable().serialize())
+  if n == 0:
+    pytest.skip("the executable came from the persistent cache (re-serialized without object files)")
+  assert n <= 32
+  np.testing.assert_allclose(np.asarray(compiled(jnp.float32(0.5), {"x": x})),
+                             np.asarray(jax.jit(_many_kernels)(x)) + 0.5, rtol=1e-6, atol=1e-6)
