@@ -19,7 +19,7 @@ backbones in inference mode; other backbones run as one executable.
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, List, Mapping, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import jax
 import numpy as np
@@ -29,7 +29,9 @@ from mambakd_jax.models.detector import build_detector
 from mambakd_jax.ops.merge import diffusion_capacity
 from mambakd_jax.ops.voxels import SparseVoxels
 
-__all__ = ["StagedForward", "row_rung"]
+__all__ = ["StagedForward", "row_rung", "STAGE_KINDS"]
+
+STAGE_KINDS = ("vfe", "block", "tail", "whole")  # the executables of a StagedForward
 
 
 def row_rung(n: int, growth: float = 1.125, multiple: int = ROW_MULTIPLE) -> int:
@@ -53,7 +55,15 @@ class StagedForward:
   "dropped_voxels": real voxels that lost a slot (0 by construction)}.
   """
 
-  def __init__(self, config: Any, growth: float = 1.125):
+  def __init__(self, config: Any, growth: float = 1.125,
+               compiler_options: Optional[Mapping[str, Optional[Dict[str, Any]]]] = None):
+    """`compiler_options`: XLA options per executable kind, {"vfe" | "block" | "tail" | "whole": dict
+    or None} (passed to `jax.jit(..., compiler_options=...)`); a kind left out gets XLA's defaults."""
+    opts = dict(compiler_options or {})
+    unknown = sorted(set(opts) - set(STAGE_KINDS))
+    if unknown:
+      raise ValueError(f"StagedForward: unknown executable kinds {unknown}; expected some of {STAGE_KINDS}")
+    self.compiler_options = {k: opts.get(k) for k in STAGE_KINDS}
     self.config = config
     self.growth = float(growth)
     self.model = build_detector(config)
@@ -62,10 +72,12 @@ class StagedForward:
     self.num_blocks = int(b.num_blocks)
     self.diff_scale = float(b.diff_scale) if bool(b.diffusion) else 0.0
     m = self.model
-    self._vfe = jax.jit(lambda v, batch: m.apply(v, batch, False, method="voxel_features"))
+    o = self.compiler_options
+    self._vfe = jax.jit(lambda v, batch: m.apply(v, batch, False, method="voxel_features"),
+                        compiler_options=o["vfe"])
     self._blocks: Dict[Tuple[int, int], Any] = {}
-    self._tail = jax.jit(self._tail_fn)
-    self._whole = jax.jit(lambda v, batch: m.apply(v, batch, train=False).head)
+    self._tail = jax.jit(self._tail_fn, compiler_options=o["tail"])
+    self._whole = jax.jit(lambda v, batch: m.apply(v, batch, train=False).head, compiler_options=o["whole"])
 
   def _block(self, i: int, out_rows: int):
     key = (i, out_rows)
@@ -78,7 +90,7 @@ class StagedForward:
           return y, st["dropped_voxels"], y.num_valid()
         return self.model.apply(v, x, method=run)
 
-      self._blocks[key] = jax.jit(fn)
+      self._blocks[key] = jax.jit(fn, compiler_options=self.compiler_options["block"])
     return self._blocks[key]
 
   def _tail_fn(self, v, x):
