@@ -97,3 +97,18 @@ def test_a_stage_that_drops_reruns_on_a_larger_rung():
   assert stats["stage_rows"][1] > row_rung(stats["stage_voxels"][1], 1.01)
   for a, b in zip(jax.tree.leaves(head), jax.tree.leaves(out.head)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * (1 + float(jnp.max(jnp.abs(b)))))
+
+
+def test_compiler_options_reach_each_executable_kind():
+  """Options of a kind go to that kind's jit (XLA rejects an unknown option there, and only there);
+  an unknown kind is refused before anything is compiled."""
+  c = make_config("tiny")
+  with pytest.raises(ValueError, match="unknown executable kinds"):
+    StagedForward(c, compiler_options={"blocks": {}})
+  batch = {k: jnp.asarray(v) for k, v in make_point_batch([_cloud(c, 4)], c).items()}
+  variables = init_detector(c, jax.random.PRNGKey(0), batch)
+  bad = {"xla_no_such_option_mambakd": True}
+  with pytest.raises(Exception, match="xla_no_such_option_mambakd"):
+    StagedForward(c, compiler_options={"vfe": bad})._vfe(variables, batch)
+  ok = StagedForward(c, compiler_options={"tail": bad})
+  jax.block_until_ready(ok._vfe(variables, batch))   # the other kinds keep XLA's defaults
