@@ -27,6 +27,9 @@ compiled (lazily, as in training) and the step time is the mean over the batches
   mlir_emitters: the configs as they are, the steps compiled with XLA:CPU's default MLIR fusion
               emitters instead of the LLVM IR emitter of mambakd_jax/xla_flags.py's training options
               (MAMBAKD_XLA_CPU_FLAGS=0 in the child).
+  fast_compile, vec512, onednn: the configs as they are, with one more XLA:CPU flag in the child's
+              XLA_FLAGS (XLA_FLAG_VARIANTS: the opt preset FAST_COMPILE, LLVM's preferred vector width
+              512 instead of 256, oneDNN thunks for dots and convolutions).
 
 --cache DIR: the children use the persistent compilation cache in DIR instead of none; run the same
 command twice and the second run's compile column is the time to load the executables, with the
@@ -60,7 +63,13 @@ sys.path.insert(0, ROOT)
 from mambakd_jax.bench import host  # noqa: E402
 
 STEPS = ("teacher", "student", "kd")
-VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked", "llvm_o1", "mlir_emitters")
+XLA_FLAG_VARIANTS = {
+    "llvm_o1": "--xla_backend_optimization_level=1",
+    "fast_compile": "--xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE",
+    "vec512": "--xla_cpu_prefer_vector_width=512",
+    "onednn": "--xla_cpu_use_onednn=true",
+}
+VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked", "mlir_emitters") + tuple(XLA_FLAG_VARIANTS)
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -72,7 +81,7 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.model.backbone3d.scan_method = "fused"
   elif variant == "stacked":
     cfg.model.backbone3d.stack_directions = True
-  elif variant not in ("current", "default_malloc", "llvm_o1", "mlir_emitters"):
+  elif variant not in ("current", "default_malloc", "mlir_emitters") + tuple(XLA_FLAG_VARIANTS):
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
 
@@ -370,8 +379,8 @@ def main() -> None:
              "--workdir", args.workdir] + (["--profile", os.path.abspath(args.profile)] if args.profile else []) \
           + (["--cache", os.path.abspath(args.cache)] if args.cache else [])
       c_env = dict(env)
-      if variant == "llvm_o1":
-        c_env["XLA_FLAGS"] = (c_env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
+      if variant in XLA_FLAG_VARIANTS:
+        c_env["XLA_FLAGS"] = (c_env.get("XLA_FLAGS", "") + " " + XLA_FLAG_VARIANTS[variant]).strip()
       if variant == "mlir_emitters":
         from mambakd_jax.xla_flags import OPT_OUT as XLA_OPT_OUT
         c_env[XLA_OPT_OUT] = "0"
@@ -402,7 +411,7 @@ def main() -> None:
           print(f"    {kms:8.1f} ms x{kn:<6d} {k[:34]:34s} | {wms:8.1f} ms x{wn:<6d} {w[:40]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "fused_scan", "default_malloc", "stacked", "llvm_o1", "mlir_emitters"):
+    for base in ("baseline", "fused_scan", "default_malloc", "stacked", "mlir_emitters") + tuple(XLA_FLAG_VARIANTS):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "
