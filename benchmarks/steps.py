@@ -25,8 +25,12 @@ compiled (lazily, as in training) and the step time is the mean over the batches
   llvm_o1:    the configs as they are, XLA:CPU's kernels compiled at LLVM -O1 instead of XLA's
               default -O2 (XLA_FLAGS=--xla_backend_optimization_level=1 in the child).
   mlir_emitters: the configs as they are, the steps compiled with XLA:CPU's default MLIR fusion
-              emitters instead of the LLVM IR emitter of mambakd_jax/xla_flags.py's training options
-              (MAMBAKD_XLA_CPU_FLAGS=0 in the child).
+              emitters (MAMBAKD_XLA_CPU_FLAGS=0 in the child).
+  llvm_ir:    the configs as they are, the steps compiled with the LLVM IR emitter of
+              mambakd_jax/xla_flags.py's training options, with --cache too (MAMBAKD_XLA_CPU_FLAGS=1).
+  "current" compiles the steps as the pipeline does: without --cache as steps that run in the process
+  that compiles them (the LLVM IR emitter on CPU), with --cache as steps a child process compiles for the
+  run to load (`loaded=True`: XLA's default emitters; the second run of the command loads them).
   fast_compile, vec512, onednn: the configs as they are, with one more XLA:CPU flag in the child's
               XLA_FLAGS (XLA_FLAG_VARIANTS: the opt preset FAST_COMPILE, LLVM's preferred vector width
               512 instead of 256, oneDNN thunks for dots and convolutions).
@@ -69,7 +73,8 @@ XLA_FLAG_VARIANTS = {
     "vec512": "--xla_cpu_prefer_vector_width=512",
     "onednn": "--xla_cpu_use_onednn=true",
 }
-VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked", "mlir_emitters") + tuple(XLA_FLAG_VARIANTS)
+VARIANTS = ("baseline", "fused_scan", "current", "default_malloc", "stacked", "mlir_emitters",
+            "llvm_ir") + tuple(XLA_FLAG_VARIANTS)
 
 
 def _apply_variant(cfg, variant: str) -> None:
@@ -81,7 +86,7 @@ def _apply_variant(cfg, variant: str) -> None:
     cfg.model.backbone3d.scan_method = "fused"
   elif variant == "stacked":
     cfg.model.backbone3d.stack_directions = True
-  elif variant not in ("current", "default_malloc", "mlir_emitters") + tuple(XLA_FLAG_VARIANTS):
+  elif variant not in ("current", "default_malloc", "mlir_emitters", "llvm_ir") + tuple(XLA_FLAG_VARIANTS):
     raise ValueError(f"unknown variant {variant!r}; choose from {VARIANTS}")
 
 
@@ -220,6 +225,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
   from mambakd_jax.train import loop
   from mambakd_jax.pipeline import datasets, load_config_file, example_batch
   from mambakd_jax.xla_flags import train_compiler_options
+  opts = train_compiler_options(loaded=bool(cache))   # as the pipeline: --cache = steps a child compiles
 
   t_cfg = load_config_file("teacher", scale)
   s_cfg = load_config_file(student, scale)
@@ -238,7 +244,7 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
     state = loop.create_state(cfg.train, variables, total, rng)
     from mambakd_jax.train import step as train_step
     fn = jax.jit(train_step.make_step(fns, loop.lr_schedule(cfg.train, total)), donate_argnums=(),
-                 compiler_options=train_compiler_options())
+                 compiler_options=opts)
     args_of = lambda b: (state, b)
   else:
     from mambakd_jax.distill import registry
@@ -252,11 +258,11 @@ def child(step: str, variant: str, scale: str, student: str, batches: int, repea
     state = loop.create_state(s_cfg.train, variables, total, rng, {kd.param_key: kd_params})
     lr_fn = loop.lr_schedule(s_cfg.train, total)
     if variant == "baseline":  # one executable: teacher forward + student step
-      fn = jax.jit(train_step.make_step(fns, lr_fn, kd, teacher_fns=t_fns), compiler_options=train_compiler_options())
+      fn = jax.jit(train_step.make_step(fns, lr_fn, kd, teacher_fns=t_fns), compiler_options=opts)
       args_of = lambda b: (state, t_vars, b)
     else:  # as the pipeline: the teacher forward and the student's step, two executables
-      t_fwd = jax.jit(train_step.teacher_forward(t_fns), compiler_options=train_compiler_options())
-      fn = _Composed(t_fwd, jax.jit(train_step.make_step(fns, lr_fn, kd), compiler_options=train_compiler_options()))
+      t_fwd = jax.jit(train_step.teacher_forward(t_fns), compiler_options=opts)
+      fn = _Composed(t_fwd, jax.jit(train_step.make_step(fns, lr_fn, kd), compiler_options=opts))
       args_of = lambda b: (state, t_vars, b)
 
   rungs = {}
@@ -381,9 +387,9 @@ def main() -> None:
       c_env = dict(env)
       if variant in XLA_FLAG_VARIANTS:
         c_env["XLA_FLAGS"] = (c_env.get("XLA_FLAGS", "") + " " + XLA_FLAG_VARIANTS[variant]).strip()
-      if variant == "mlir_emitters":
+      if variant in ("mlir_emitters", "llvm_ir"):
         from mambakd_jax.xla_flags import OPT_OUT as XLA_OPT_OUT
-        c_env[XLA_OPT_OUT] = "0"
+        c_env[XLA_OPT_OUT] = "0" if variant == "mlir_emitters" else "1"
       if variant == "default_malloc":
         c_env.pop("GLIBC_TUNABLES", None)
         from mambakd_jax.hostmem import OPT_OUT
@@ -411,7 +417,7 @@ def main() -> None:
           print(f"    {kms:8.1f} ms x{kn:<6d} {k[:34]:34s} | {wms:8.1f} ms x{wn:<6d} {w[:40]}", flush=True)
   by = {(r["step"], r["variant"]): r for r in rows}
   for step in STEPS:
-    for base in ("baseline", "fused_scan", "default_malloc", "stacked", "mlir_emitters") + tuple(XLA_FLAG_VARIANTS):
+    for base in ("baseline", "fused_scan", "default_malloc", "stacked", "mlir_emitters", "llvm_ir") + tuple(XLA_FLAG_VARIANTS):
       if (step, base) in by and (step, "current") in by:
         b, c = by[(step, base)], by[(step, "current")]
         print(f"{step:8s} current vs {base}: speed-up {b['step_s'] / c['step_s']:.2f}x, compile "

@@ -275,9 +275,10 @@ def kd_params_key(config) -> jax.Array:
   return jax.random.fold_in(jax.random.PRNGKey(int(config.train.seed)), KD_PARAMS_FOLD)
 
 
-def detector_stage(config, train_ds, desc: str = "train", init_variables: Optional[Mapping[str, Any]] = None
-                   ) -> Stage:
-  """One detector (teacher, or student without KD) trained alone."""
+def detector_stage(config, train_ds, desc: str = "train", init_variables: Optional[Mapping[str, Any]] = None,
+                   loaded: bool = False) -> Stage:
+  """One detector (teacher, or student without KD) trained alone. `loaded`: its step is compiled by
+  `compile_in_child` and loaded here (`xla_flags.train_compiler_options`)."""
   fns = loop.detector_fns(config)
   sampler = _sampler(config, train_ds)
   total = loop.total_train_steps(config.train, sampler.steps_per_epoch)
@@ -292,7 +293,7 @@ def detector_stage(config, train_ds, desc: str = "train", init_variables: Option
   mesh = sharding.make_mesh(tuple(config.train.mesh_axes))
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
   step = precompile.Prepared(sharding.jit_data_parallel(
-      train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh), f"{desc} step")
+      train_step.make_step(fns, loop.lr_schedule(config.train, total)), mesh, loaded=loaded), f"{desc} step")
   rep, dat = sharding.replicated(mesh), sharding.data_sharding(mesh)
 
   def prepare(pre: precompile.Precompiler, batch) -> None:
@@ -338,12 +339,12 @@ def _eval_fn(config, val_ds, workdir: str, tag: str) -> Optional[Callable]:
   return fn
 
 
-def distill_stage(config, t_config, teacher_variables, train_ds) -> Stage:
+def distill_stage(config, t_config, teacher_variables, train_ds, loaded: bool = False) -> Stage:
   """The student of `config` distilled from the teacher (`config.distill.method`, a name of
-  `distill.registry.KD_METHODS`; "none" trains the student alone)."""
+  `distill.registry.KD_METHODS`; "none" trains the student alone). `loaded`: as `detector_stage`."""
   from mambakd_jax.distill import registry
   if str(config.distill.method) == registry.NO_KD:
-    return detector_stage(config, train_ds, desc="student")
+    return detector_stage(config, train_ds, desc="student", loaded=loaded)
   s_fns, t_fns = loop.detector_fns(config), loop.detector_fns(t_config)
   ex = example_batch(train_ds)
   t_shape = jax.eval_shape(lambda v, b: t_fns.apply(v, b, False, None)[0], teacher_variables, ex)
@@ -372,10 +373,10 @@ def distill_stage(config, t_config, teacher_variables, train_ds) -> Stage:
   sharding.check_batch_divisible(int(config.train.batch_size), mesh)
   # Two executables: the frozen teacher's forward and the student's KD step.
   t_fwd = precompile.Prepared(sharding.jit_data_parallel(train_step.teacher_forward(t_fns), mesh,
-                                                         num_replicated_args=1), "teacher forward")
+                                                         num_replicated_args=1, loaded=loaded), "teacher forward")
   kd_jit = precompile.Prepared(sharding.jit_data_parallel(
-      train_step.make_step(s_fns, loop.lr_schedule(config.train, total), kd), mesh, num_replicated_args=2),
-      "distill step")
+      train_step.make_step(s_fns, loop.lr_schedule(config.train, total), kd), mesh, num_replicated_args=2,
+      loaded=loaded), "distill step")
 
   def step(state, teacher_variables, batch):
     return kd_jit(state, t_fwd(teacher_variables, batch), batch)
@@ -532,9 +533,12 @@ def precompile_mode(config) -> str:
 
 
 def student_stages(config, t_cfg, t_vars, train_ds) -> Tuple[Optional[Stage], Stage]:
-  """(student alone or None, student + KD) of the run, built before they train."""
-  s_stage = detector_stage(config, train_ds, desc="student") if bool(config.run.student_without_kd) else None
-  return s_stage, distill_stage(config, t_cfg, t_vars, train_ds)
+  """(student alone or None, student + KD) of the run, built before they train; their steps get the
+  compiler options of executables that `compile_in_child` compiles and the run loads."""
+  loaded = child_compiles(config)
+  s_stage = (detector_stage(config, train_ds, desc="student", loaded=loaded)
+             if bool(config.run.student_without_kd) else None)
+  return s_stage, distill_stage(config, t_cfg, t_vars, train_ds, loaded=loaded)
 
 
 def announce_compiles(pre: precompile.Precompiler, config, t_cfg, t_vars, s_stage: Optional[Stage],
@@ -554,6 +558,13 @@ def announce_compiles(pre: precompile.Precompiler, config, t_cfg, t_vars, s_stag
 CHILD_CONFIG = "precompile_config.pkl"
 
 
+def child_compiles(config) -> bool:
+  """Whether `run` hands its compiles to `compile_in_child`: config.run.precompile "process", the CPU
+  backend, a persistent compilation cache and a single process (the same answer in the child)."""
+  return (precompile_mode(config) == "process" and bool(jax.config.jax_compilation_cache_dir)
+          and jax.default_backend() == "cpu" and jax.process_count() == 1)
+
+
 def compile_in_child(config, workdir: str) -> bool:
   """Compiles the run's executables (`announce_compiles`) in a child process that writes them to
   the persistent compilation cache, so that this process only loads them. True when the child
@@ -568,7 +579,7 @@ def compile_in_child(config, workdir: str) -> bool:
   import subprocess
   cache_dir = jax.config.jax_compilation_cache_dir
   if not cache_dir or jax.default_backend() != "cpu" or jax.process_count() != 1:
-    return False
+    return False   # child_compiles(config) is False (run calls this for "process" only)
   path = os.path.join(workdir, CHILD_CONFIG)
   with fileio.atomic_path(path) as tmp:
     with open(tmp, "wb") as f:

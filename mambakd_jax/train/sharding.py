@@ -157,12 +157,13 @@ def replicate(tree: Any, mesh: Mesh) -> Any:
 
 
 def jit_data_parallel(fn: Callable, mesh: Mesh, num_replicated_args: int = 1,
-                      donate_state: bool = False) -> Callable:
+                      donate_state: bool = False, loaded: bool = False) -> Callable:
   """jit(fn) for `fn(*replicated_args, batch) -> (replicated_out...)`: the first `num_replicated_args`
   arguments (state, teacher variables, ...) and all outputs replicated, the last argument (the batch
-  dict) sharded along 'data'. Compiled with `xla_flags.train_compiler_options()`."""
+  dict) sharded along 'data'. Compiled with `xla_flags.train_compiler_options(loaded=loaded)`
+  (`loaded`: another process compiles it, this one loads it from the persistent cache)."""
   from mambakd_jax.xla_flags import train_compiler_options
   rep, dat = replicated(mesh), data_sharding(mesh)
   in_sh = tuple([rep] * num_replicated_args) + (dat,)
   return jax.jit(fn, in_shardings=in_sh, out_shardings=rep,
-                 donate_argnums=(0,) if donate_state else (), compiler_options=train_compiler_options())
+                 donate_argnums=(0,) if donate_state else (), compiler_options=train_compiler_options(loaded=loaded))
