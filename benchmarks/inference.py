@@ -28,6 +28,18 @@ FRAME = os.path.join(ROOT, "tests", "data", "mmdet3d_demo_nuscenes",
                      "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin")
 
 
+def frame_model(name: str, scale: str, points, seed: int = 0):
+  """(config, the frame's batch as jax arrays, random variables of seed) of configs/<name>.py:scale."""
+  import jax
+  import jax.numpy as jnp
+  from mambakd_jax.bench.complexity import frame_batch
+  from mambakd_jax.models.detector import init_detector
+  from mambakd_jax.pipeline import load_config_file
+  cfg = load_config_file(name, scale)
+  batch = frame_batch(cfg, points)
+  return cfg, {k: jnp.asarray(v) for k, v in batch.items()}, init_detector(cfg, jax.random.PRNGKey(seed), batch)
+
+
 def child(model: str, scale: str, variant: str, runs: int, warmup: int, out_npz: str) -> dict:
   import jax
   import jax.numpy as jnp

@@ -18,7 +18,7 @@ import statistics
 import sys
 import time
 
-from inference import FRAME  # the real nuScenes key frame (benchmarks/inference.py also puts the repo on sys.path)
+from inference import FRAME, frame_model  # the real nuScenes key frame (benchmarks/inference.py also puts the repo on sys.path)
 
 
 def main() -> None:
@@ -33,19 +33,15 @@ def main() -> None:
   import jax
   import jax.numpy as jnp
   from mambakd_jax.bench import host
-  from mambakd_jax.bench.complexity import frame_batch, load_points
+  from mambakd_jax.bench.complexity import load_points
   from mambakd_jax.deploy.staged import StagedForward
-  from mambakd_jax.models.detector import build_detector, init_detector
-  from mambakd_jax.pipeline import load_config_file
+  from mambakd_jax.models.detector import build_detector
 
   pts = load_points(FRAME)
   print(f"machine: {host.describe()} | {FRAME.split('/')[-1]} at {args.scale} geometry | growth {args.growth} | "
         f"median of {args.rounds} alternating rounds", flush=True)
   for name in args.models.split(","):
-    cfg = load_config_file(name, args.scale)
-    batch = frame_batch(cfg, pts)
-    jb = {k: jnp.asarray(v) for k, v in batch.items()}
-    variables = init_detector(cfg, jax.random.PRNGKey(0), batch)
+    cfg, jb, variables = frame_model(name, args.scale, pts)
     det = build_detector(cfg)
     whole = lambda v, b: (lambda o: [x.mask for x in o.block_voxels] + [o.voxels.mask])(det.apply(v, b, train=False))
     t0 = time.perf_counter()

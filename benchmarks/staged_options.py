@@ -23,7 +23,7 @@ import os
 import statistics
 import time
 
-from inference import FRAME  # the real nuScenes key frame (benchmarks/inference.py also puts the repo on sys.path)
+from inference import FRAME, frame_model  # the real nuScenes key frame (benchmarks/inference.py also puts the repo on sys.path)
 
 VARIANTS = {
     "llvm_ir": {"xla_cpu_use_fusion_emitters": False},   # what the training steps get (mambakd_jax/xla_flags.py)
@@ -115,19 +115,14 @@ def main() -> None:
   import jax
   import jax.numpy as jnp
   from mambakd_jax.bench import host
-  from mambakd_jax.bench.complexity import frame_batch, load_points
+  from mambakd_jax.bench.complexity import load_points
   from mambakd_jax.deploy.staged import StagedForward
-  from mambakd_jax.models.detector import init_detector
-  from mambakd_jax.pipeline import load_config_file
 
   pts = load_points(FRAME)
   print(f"machine: {host.describe()} | {FRAME.split('/')[-1]} at {args.scale} geometry | "
         f"median of {args.rounds} alternating rounds per executable", flush=True)
   for name in args.models.split(","):
-    cfg = load_config_file(name, args.scale)
-    batch = frame_batch(cfg, pts)
-    jb = {k: jnp.asarray(v) for k, v in batch.items()}
-    variables = init_detector(cfg, jax.random.PRNGKey(0), batch)
+    cfg, jb, variables = frame_model(name, args.scale, pts)
     default = StagedForward(cfg)
     calls = []
     undo = _recorder(default, calls)
