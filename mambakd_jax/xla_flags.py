@@ -7,7 +7,7 @@ EPYC VM, `python benchmarks/steps.py --variants mlir_emitters,current`, README "
 emitters"): 35-45 % less peak host memory in the compile, half the object files, and in the compiling
 process the steps 1.2-2.0x faster. A step loaded from the persistent cache by a process that did not
 compile it ran as fast or faster with XLA's default emitters (teacher 1.80-1.94 vs 2.20-2.25 s, KD
-1.14-1.17 vs 1.44 s), so the steps that `pipeline.compile_in_child` compiles for the run to load
+1.14-1.17 vs 1.26-1.44 s), so the steps that `pipeline.compile_in_child` compiles for the run to load
 (`loaded=True`) keep XLA's defaults, as does inference (1.2x slower with the option).
 
 The options go to `jax.jit(..., compiler_options=...)`, per executable: they are part of its
