@@ -568,8 +568,7 @@ def child_compiles(config) -> bool:
 def compile_in_child(config, workdir: str) -> bool:
   """Compiles the run's executables (`announce_compiles`) in a child process that writes them to
   the persistent compilation cache, so that this process only loads them. True when the child
-  finished; False (nothing done) without a CPU backend, a persistent cache or a single process, or
-  when the child failed (with a warning: the run then compiles in this process).
+  finished; False (nothing done) when `child_compiles(config)` is False, or when the child failed (with a warning: the run then compiles in this process).
 
   Why: XLA:CPU's compiles leave glibc's heap (one arena, never trimmed: `mambakd_jax.hostmem`) full of
   free chunks, and every later step pays for it in malloc (`_int_malloc` 18 % of a student-h step's
@@ -577,9 +576,9 @@ def compile_in_child(config, workdir: str) -> bool:
   0.361 s, README "Compiles in a child process")."""
   import pickle
   import subprocess
+  if not child_compiles(config):
+    return False
   cache_dir = jax.config.jax_compilation_cache_dir
-  if not cache_dir or jax.default_backend() != "cpu" or jax.process_count() != 1:
-    return False   # child_compiles(config) is False (run calls this for "process" only)
   path = os.path.join(workdir, CHILD_CONFIG)
   with fileio.atomic_path(path) as tmp:
     with open(tmp, "wb") as f:
